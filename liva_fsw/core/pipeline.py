@@ -32,8 +32,8 @@ and ``_record_applied_t``, which rebuild the named tuples inside compiled code.
 """
 from __future__ import annotations
 
+import math
 from collections import namedtuple
-from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
@@ -42,10 +42,10 @@ from liva_fsw.core.allocation import allocate_kernel
 from liva_fsw.core.controllers import CS_ROWS, CS_U, CS_U_APPLIED, Gains, control_law
 from liva_fsw.core.estimator import (WH_U, est_eval, est_push, est_reset, new_state, new_sums, new_w_history,
                                      w_at, w_rebase, w_record)
-from liva_fsw.core.kinematics import body_to_eta_force, eta_to_body_force, mv, nu_from_eta_dot
+from liva_fsw.core.kinematics import body_to_eta_force_t, eta_to_body_force_t, nu_from_eta_dot_t
 from liva_fsw.core.constants import DOF_NAMES
-from liva_fsw.core.observer import current_feedforward, observer_gains, observer_step
-from liva_fsw.core.thruster import ThrusterGrid, grid_force_to_pwm
+from liva_fsw.core.observer import current_feedforward_t, observer_gains, observer_step
+from liva_fsw.core.thruster import ThrusterGrid, grid_force_to_pwm, grid_pwm_to_force
 
 # -- the kernel state ------------------------------------------------------------------------
 EstimatorState = namedtuple("EstimatorState", "tb yb meta es wt wh wmeta win")
@@ -115,6 +115,21 @@ def _neutral(out, thr):
         out[R_THRUST_N, i] = 0.0
 
 
+# rows of the tick kernel's scratch (one allocation per tick instead of one per small vector)
+_W_Y, _W_YD, _W_YDD, _W_WDD, _W_U, _W_FH, _W_E, _W_TAU, _W_SAT = range(9)
+_W_OBS = 9                                        # 3 rows: the observer's new state
+_W_CS = _W_OBS + len(OBS_ROWS)                    # CS_ROWS rows: the controller's new state
+_W_ROWS = _W_CS + CS_ROWS
+
+
+@njit(cache=True, inline="always")
+def _finite_row(a):
+    for i in range(a.shape[0]):
+        if not np.isfinite(a[i]):
+            return False
+    return True
+
+
 @njit(cache=True)
 def tick_kernel(t, dt, ref, est, ctl, obs, alloc, thr, out, hold=False):
     """One control tick at time t (see module docstring).  Returns False (and neutral PWM, no
@@ -124,10 +139,11 @@ def tick_kernel(t, dt, ref, est, ctl, obs, alloc, thr, out, hold=False):
     Allocation; ``thr``: the calibration's ThrusterGrid; ``out``: (len(OUT_ROWS), 6).
     ``hold``: this tick's command is not (yet) sent to the thrusters; the command history used
     by F_hat keeps the previously applied one until ``record_applied_kernel`` says otherwise."""
-    y = np.empty(6)
-    yd = np.empty(6)
-    ydd = np.empty(6)
-    wdd = np.empty(6)
+    w = np.empty((_W_ROWS, 6))
+    y = w[_W_Y]
+    yd = w[_W_YD]
+    ydd = w[_W_YDD]
+    wdd = w[_W_WDD]
     tb, yb, meta, es, wt, wh, wmeta, win = est          # once: a field read in a loop costs a refcount
     for g in range(2):
         s = slice(3 * g, 3 * g + 3)                     # group g's axes
@@ -136,52 +152,66 @@ def tick_kernel(t, dt, ref, est, ctl, obs, alloc, thr, out, hold=False):
             for i in range(6):
                 out[R_PWM_US, i] = thr.pwm_neutral_us
             return False
-    ok = np.all(np.isfinite(y)) and np.all(np.isfinite(yd)) and np.all(np.isfinite(ydd)) \
-        and np.all(np.isfinite(ref)) and np.isfinite(dt) and dt > 0.0
+    ok = _finite_row(y) and _finite_row(yd) and _finite_row(ydd) and _finite_row(ref[0]) \
+        and _finite_row(ref[1]) and _finite_row(ref[2]) and np.isfinite(dt) and dt > 0.0
     if not ok:
         _neutral(out, thr)
         return False
-    nu_meas = nu_from_eta_dot(y, yd)
+    nu_meas = nu_from_eta_dot_t(y, yd)
     # work on copies so a non-finite result leaves the states untouched
-    obs_new = obs.obs.copy()
-    cstate_new = ctl.cstate.copy()
+    obs_new = w[_W_OBS:_W_OBS + len(OBS_ROWS)]
+    obs_new[:, :] = obs.obs
+    cstate_new = w[_W_CS:_W_CS + CS_ROWS]
+    cstate_new[:, :] = ctl.cstate
     observer_step(dt, y, nu_meas, obs_new[OBS_TAU_C], obs_new[OBS_NU_HAT], obs_new[OBS_NU_C_HAT],
                   obs.K1, obs.K2, obs.vp)                                  # eq. (15)-(17)
-    u = np.empty(6)
-    Fh = np.empty(6)
-    e = np.empty(6)
+    u = w[_W_U]
+    Fh = w[_W_FH]
+    e = w[_W_E]
     control_law(dt, y, yd, ydd, wdd, ref, ctl.G, cstate_new, out[R_SATURATED], ctl.int_limit,
                 u, Fh, e)                                                  # eq. (26)-(33)
-    tau_eta = alloc.K_T * u                                                # K_T u, eq. (19), (23)
-    tau_b = eta_to_body_force(y, tau_eta)
-    tau_ff = np.zeros(6)
+    K_T = alloc.K_T
+    tau_eta = (K_T[0] * u[0], K_T[1] * u[1], K_T[2] * u[2], K_T[3] * u[3], K_T[4] * u[4], K_T[5] * u[5])  # K_T u, eq. (19), (23)
+    tb6 = eta_to_body_force_t(y, tau_eta)
+    tau_b = w[_W_TAU]
     if ctl.use_ff:
-        tau_ff = current_feedforward(nu_meas, obs_new[OBS_NU_C_HAT], obs.vp)
-        tau_b = tau_b + tau_ff
-    if not (np.all(np.isfinite(tau_b)) and np.all(np.isfinite(obs_new))):
+        tau_ff = current_feedforward_t(nu_meas, obs_new[OBS_NU_C_HAT], obs.vp)
+        for i in range(6):
+            tau_b[i] = tb6[i] + tau_ff[i]
+    else:
+        tau_ff = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        for i in range(6):
+            tau_b[i] = tb6[i]
+    if not (_finite_row(tau_b) and _finite_row(obs_new[0]) and _finite_row(obs_new[1])
+            and _finite_row(obs_new[2])):
         _neutral(out, thr)
         return False
-    F = np.empty(alloc.P.shape[1])
-    sat = np.empty(6)
+    P = alloc.P
+    nthr = P.shape[1]
+    F = np.empty(nthr)
+    sat = w[_W_SAT]
     allocate_kernel(tau_b, alloc.Pinv, alloc.lo, alloc.hi, alloc.group_of_axis, alloc.n_groups,
                     F, sat)                                                # eq. (21)-(22)
-    tau_app = mv(alloc.P, F)                                               # tau_c = P F_T, eq. (23)
-    u_app = body_to_eta_force(y, tau_app - tau_ff) / alloc.K_T            # u_applied for F_hat, eq. (26)
+    # tau_c = P F_T, eq. (23); u_applied for F_hat, eq. (26)
+    ta = _mv_rows(P, F)
+    ua = body_to_eta_force_t(y, (ta[0] - tau_ff[0], ta[1] - tau_ff[1], ta[2] - tau_ff[2],
+                                 ta[3] - tau_ff[3], ta[4] - tau_ff[4], ta[5] - tau_ff[5]))
     # commit the new state
     obs.obs[:, :] = obs_new
-    obs.obs[OBS_TAU_C, :] = tau_app
-    ctl.cstate[:, :] = cstate_new
-    ctl.cstate[CS_U_APPLIED, :] = u_app
-    ctl.cstate[CS_U, :] = u
+    cstate = ctl.cstate
+    cstate[:, :] = cstate_new
+    for i in range(6):
+        obs.obs[OBS_TAU_C, i] = ta[i]
+        cstate[CS_U_APPLIED, i] = ua[i] / K_T[i]
+        cstate[CS_U, i] = u[i]
     if hold and wmeta[1] > 0:
         w_record(wt, wh, wmeta, t, wh[(wmeta[0] - 1) % wt.shape[0], WH_U])   # (reads the previous row, writes the next)
     else:
-        w_record(wt, wh, wmeta, t, u_app)
+        w_record(wt, wh, wmeta, t, cstate[CS_U_APPLIED])
     w_rebase(wt, wh, wmeta, tb, yb, meta, es, 1e6)
     grid_force_to_pwm(thr, F, out[R_PWM_US])                               # the thruster map (Figure 4)
-    K_T = alloc.K_T
     nu_c_hat = obs.obs[OBS_NU_C_HAT]
-    for i in range(F.shape[0]):
+    for i in range(nthr):
         out[R_THRUST_N, i] = F[i]
         out[R_U_THRUSTER, i] = F[i] / K_T[i]
     for i in range(6):
@@ -193,10 +223,30 @@ def tick_kernel(t, dt, ref, est, ctl, obs, alloc, thr, out, hold=False):
         out[R_U, i] = u[i]
         out[R_TAU_C, i] = tau_b[i]
         out[R_SATURATED, i] = sat[i]
-        out[R_TAU_APPLIED, i] = tau_app[i]
+        out[R_TAU_APPLIED, i] = ta[i]
         out[R_NU_C_HAT, i] = nu_c_hat[i]
         out[R_TAU_FF, i] = tau_ff[i]
     return True
+
+
+@njit(cache=True, inline="always")
+def _mv_rows(P, F):
+    """P F for the (6, n) configuration matrix, as a 6-tuple (``mv``'s order)."""
+    a0 = 0.0
+    a1 = 0.0
+    a2 = 0.0
+    a3 = 0.0
+    a4 = 0.0
+    a5 = 0.0
+    for j in range(P.shape[1]):
+        f = F[j]
+        a0 += P[0, j] * f
+        a1 += P[1, j] * f
+        a2 += P[2, j] * f
+        a3 += P[3, j] * f
+        a4 += P[4, j] * f
+        a5 += P[5, j] * f
+    return (a0, a1, a2, a3, a4, a5)
 
 
 @njit(cache=True)
@@ -206,26 +256,32 @@ def record_applied_kernel(t, thrust_n, est, ctl, alloc, out):
     tau_ff) / K_T, held by the command history behind F_hat (eq. 26) until the next record.
     Must follow that tick (``out`` holds its eta_hat and tau_ff).  Returns False, changing
     nothing, when no tick was recorded at t or a value is not finite."""
-    nmax = est.wt.shape[0]
-    if est.wmeta[1] == 0:
+    return _record_core(t, thrust_n, est.wt, est.wh, est.wmeta, ctl.cstate, alloc.P, alloc.K_T, out)
+
+
+@njit(cache=True, inline="always")
+def _record_core(t, thrust_n, wt, wh, wmeta, cstate, P, K_T, out):
+    """:func:`record_applied_kernel` on the arrays it touches."""
+    nmax = wt.shape[0]
+    if wmeta[1] == 0:
         return False
-    newest = (est.wmeta[0] - 1) % nmax
-    if abs(est.wt[newest] - t) > 1e-9:
+    newest = (wmeta[0] - 1) % nmax
+    if abs(wt[newest] - t) > 1e-9:
         return False
     for i in range(thrust_n.shape[0]):
         if not np.isfinite(thrust_n[i]):
             return False
-    tau = mv(alloc.P, thrust_n)
+    ta = _mv_rows(P, thrust_n)
+    ua = body_to_eta_force_t(out[R_ETA_HAT], (ta[0] - out[R_TAU_FF, 0], ta[1] - out[R_TAU_FF, 1],
+                                              ta[2] - out[R_TAU_FF, 2], ta[3] - out[R_TAU_FF, 3],
+                                              ta[4] - out[R_TAU_FF, 4], ta[5] - out[R_TAU_FF, 5]))
     for i in range(6):
-        tau[i] -= out[R_TAU_FF, i]
-    u = body_to_eta_force(out[R_ETA_HAT], tau)
-    K_T = alloc.K_T
-    for i in range(6):
-        u[i] /= K_T[i]
-        if not np.isfinite(u[i]):
+        if not np.isfinite(ua[i] / K_T[i]):
             return False
-    est.wh[newest, WH_U, :] = u
-    ctl.cstate[CS_U_APPLIED, :] = u
+    for i in range(6):
+        u = ua[i] / K_T[i]
+        wh[newest, WH_U, i] = u
+        cstate[CS_U_APPLIED, i] = u
     return True
 
 
@@ -246,19 +302,64 @@ def _record_applied_t(t, thrust_n, est, ctl, alloc, out):
     return record_applied_kernel(t, thrust_n, EstimatorState(*est), ControllerState(*ctl), Allocation(*alloc), out)
 
 
-@dataclass(frozen=True)
+@njit(cache=True, inline="always")
+def _push_finite(est, g, t, y, w6):
+    if not (np.isfinite(t) and np.isfinite(y[0]) and np.isfinite(y[1]) and np.isfinite(y[2])):
+        return False
+    return push_sample_kernel(est, g, t, y, w6)
+
+
+@njit(cache=True)
+def _step_t(t, dt, ref, est, ctl, obs, alloc, thr, out, hold, ta, ya, tp, yp, th, yh, w6):
+    """The daemon's tick in one call: push the new samples (attitude ``ya`` stamped ``ta``,
+    position ``yp`` at ``tp``, then a held position ``yh`` at ``th``; a NaN stamp: none), then
+    :func:`tick_kernel`.  Plain tuples in (see the module docstring)."""
+    e = EstimatorState(*est)
+    if ta == ta:
+        _push_finite(e, 1, ta, ya, w6)
+    if tp == tp:
+        _push_finite(e, 0, tp, yp, w6)
+    if th == th:
+        _push_finite(e, 0, th, yh, w6)
+    return tick_kernel(t, dt, ref, e, ControllerState(*ctl), ObserverState(*obs), Allocation(*alloc),
+                       ThrusterGrid(*thr), out, hold)
+
+
+@njit(cache=True)
+def _record_applied_pwm_t(t, pwm_us, thr, wt, wh, wmeta, cstate, P, K_T, out, thrust):
+    """:func:`record_applied_kernel` of the PWM that went out, read back through the calibration
+    table (``grid_pwm_to_force``) in the same call; only the arrays it touches are passed (each
+    argument costs the call from Python its unboxing)."""
+    for i in range(pwm_us.shape[0]):
+        if not np.isfinite(pwm_us[i]):
+            return False
+    grid_pwm_to_force(ThrusterGrid(*thr), pwm_us, thrust)
+    return _record_core(t, thrust, wt, wh, wmeta, cstate, P, K_T, out)
+
+
 class TickOutput:
-    ok: bool
-    eta_hat: np.ndarray
-    eta_dot_hat: np.ndarray
-    e: np.ndarray
-    F_hat: np.ndarray
-    u: np.ndarray
-    tau_c: np.ndarray
-    thrust_n: np.ndarray
-    pwm_us: np.ndarray
-    saturated: np.ndarray
-    nu_c_hat: np.ndarray
+    """One tick's results: ``ok`` and the rows of the kernel's output (a private copy), by name.
+    The rows are views made when asked for, so a tick that nobody reads in full costs one copy."""
+
+    __slots__ = ("ok", "rows")
+
+    def __init__(self, ok: bool, rows: np.ndarray):
+        self.ok = ok
+        self.rows = rows
+
+    eta_hat = property(lambda self: self.rows[R_ETA_HAT])
+    eta_dot_hat = property(lambda self: self.rows[R_ETA_DOT_HAT])
+    e = property(lambda self: self.rows[R_E])
+    F_hat = property(lambda self: self.rows[R_F_HAT])
+    u = property(lambda self: self.rows[R_U])
+    tau_c = property(lambda self: self.rows[R_TAU_C])
+    thrust_n = property(lambda self: self.rows[R_THRUST_N])
+    pwm_us = property(lambda self: self.rows[R_PWM_US])
+    saturated = property(lambda self: self.rows[R_SATURATED] > 0.5)
+    nu_c_hat = property(lambda self: self.rows[R_NU_C_HAT])
+
+    def __repr__(self) -> str:
+        return f"TickOutput(ok={self.ok}, pwm_us={self.pwm_us.tolist()})"
 
 
 class ControlPipeline:
@@ -288,6 +389,8 @@ class ControlPipeline:
         self.K_T = vehicle.allocator.K_T.astype(float)
         self.out = np.zeros((len(OUT_ROWS), 6))
         self._w6 = np.zeros(6)
+        self._z3 = np.zeros(3)
+        self._thrust = np.zeros(vehicle.allocator.P.shape[1])
         self._est_t, self._obs_t, self._thr_t = tuple(self.est), tuple(self.observer), tuple(self.thr)
         self._t_last: float | None = None
 
@@ -382,9 +485,50 @@ class ControlPipeline:
                      self.vehicle.allocator.arrays() + (self.K_T,), self._thr_t, self.out, bool(hold))
         if ok:
             self._t_last = float(t)
-        o = self.out.copy()             # one copy; the fields are its rows, the pipeline's own out stays private
-        return TickOutput(bool(ok), o[R_ETA_HAT], o[R_ETA_DOT_HAT], o[R_E], o[R_F_HAT], o[R_U], o[R_TAU_C],
-                          o[R_THRUST_N], o[R_PWM_US], o[R_SATURATED] > 0.5, o[R_NU_C_HAT])
+        return TickOutput(bool(ok), self.out.copy())   # one copy: the pipeline's own out stays private
+
+    def step(self, t: float, dt: float, ref: np.ndarray, att_t: float = math.nan, att=None,
+             pos_t: float = math.nan, pos=None, hold_t: float = math.nan, hold_xyz=None,
+             hold: bool = True) -> TickOutput:
+        """The daemon's tick in one compiled call: push the attitude sample ``att`` stamped
+        ``att_t``, the position fix ``pos`` at ``pos_t`` and a held position ``hold_xyz`` at
+        ``hold_t`` (in that order; a NaN stamp, the default, pushes nothing), then
+        :meth:`tick` at t with the measured ``dt``.  The samples must be finite float64 (3,)
+        arrays and ``ref`` a (3, 6) float64 array (the caller checks the types; a non-finite
+        sample is not pushed, a non-finite reference makes the tick not ok, with neutral PWM)."""
+        z = self._z3
+        ok = _step_t(t, dt, ref, self._est_t, self._ctl_t(), self._obs_t,
+                     self.vehicle.allocator.arrays() + (self.K_T,), self._thr_t, self.out, hold,
+                     att_t, z if att is None else att, pos_t, z if pos is None else pos,
+                     hold_t, z if hold_xyz is None else hold_xyz, self._w6)
+        if ok:
+            self._t_last = t
+        return TickOutput(ok, self.out.copy())
+
+    def record_applied_pwm(self, t: float, pwm_us: np.ndarray) -> bool:
+        """:meth:`record_applied` of the PWM that went out (a float64 vector, one per thruster),
+        read back through the calibration table in the same compiled call."""
+        if pwm_us.shape != self._thrust.shape or pwm_us.dtype != np.float64:
+            pwm_us = np.ascontiguousarray(pwm_us, dtype=float)
+            if pwm_us.shape != self._thrust.shape:
+                return False
+        est = self.est
+        return _record_applied_pwm_t(t, pwm_us, self._thr_t, est.wt, est.wh, est.wmeta, self.cstate,
+                                     self.vehicle.allocator.P, self.K_T, self.out, self._thrust)
+
+    def warm_up(self) -> None:
+        """Load (or compile) the kernels :meth:`step` and :meth:`record_applied_pwm` call, on a
+        scratch pipeline of the same vehicle (this one's state is not touched), so that the first
+        tick of a loop does not pay for it."""
+        import copy
+        p = ControlPipeline(self.vehicle, copy.deepcopy(self.gains), self.kind, self.dt)
+        z = np.zeros(3)
+        ref = np.zeros((3, 6))
+        for k in range(4):
+            t = k * self.dt
+            p.step(t, self.dt, ref, t, z, t, z, math.nan, None, hold=True)
+            p.record_applied_pwm(t, np.full(p._thrust.shape[0], self.thr.pwm_neutral_us))
+        p.tick(4 * self.dt, ref, dt=self.dt, hold=True)
 
     @property
     def axis_names(self) -> tuple[str, ...]:

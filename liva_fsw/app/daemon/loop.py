@@ -34,19 +34,24 @@ state.py, failsafe.py, config.py, sdnotify.py.
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import gc
 import json
 import math
+import os
+import queue
 import signal
 import sys
+import threading
 import time
 import traceback
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from liva_fsw.app.daemon import commands, mission, snapshot
-from liva_fsw.app.daemon.clock import clock_for, new_event_loop
+from liva_fsw.app.daemon.clock import clock_for, new_event_loop, realtime_setup
 from liva_fsw.app.daemon.commands import CommandError
 from liva_fsw.app.daemon.config import DaemonConfig
 from liva_fsw.app.daemon.failsafe import FailsafeMonitor, Snapshot, stronger
@@ -60,6 +65,33 @@ EXIT_OK = 0
 EXIT_ERROR = 1
 EXIT_CONFIG = 2
 EXIT_NOT_NEUTRAL = 3
+
+
+_FLYING = (Mode.MISSION, Mode.ARMED, Mode.ABORT)
+
+
+@dataclass
+class _LoopState:
+    t_next: float                  # the next absolute deadline
+    last: float                    # the last tick's time (measured dt)
+    last_start: float | None = None
+
+
+def _f3(v) -> np.ndarray:
+    """A sample as the kernels take it: a C-contiguous float64 (3,) array (no copy when it is one)."""
+    if type(v) is np.ndarray and v.dtype == np.float64 and v.shape == (3,) and v.flags.c_contiguous:
+        return v
+    return np.ascontiguousarray(v, dtype=np.float64).reshape(3)
+
+
+def _ref66(r) -> np.ndarray:
+    """The reference as the kernels take it: a C-contiguous float64 (3, 6) array."""
+    if type(r) is np.ndarray and r.dtype == np.float64 and r.shape == (3, 6) and r.flags.c_contiguous:
+        return r
+    a = np.ascontiguousarray(r, dtype=np.float64)
+    if a.shape != (3, 6):
+        raise ValueError(f"reference must be (3, 6) [r; r_dot; r_ddot], got {a.shape}")
+    return a
 
 
 def _finite3(v) -> bool:
@@ -92,11 +124,12 @@ class Daemon:
         self.mission_duration = duration_s if duration_s is not None else cfg.mission.duration_s
         self.backend = backend if backend is not None else Backend()
         self.backend.setup(self.vehicle, mission_duration_s=self.mission_duration)
-        self.clock = clock_for(self.backend)
+        self.clock = clock_for(self.backend, spin_s=cfg.spin_us * 1e-6)
         self.attitude = self.backend.make_driver("attitude", cfg.attitude.name, cfg.attitude.options)
         self.position = self.backend.make_driver("position", cfg.position.name, cfg.position.options)
         self.thrusters = self.backend.make_driver("thrusters", cfg.thrusters.name, cfg.thrusters.options)
-        self.out = Output(self.thrusters, self.pipe, self.vehicle.thrusters.pwm_to_force, self.esc_period)
+        self.out = Output(self.thrusters, self.pipe, None, self.esc_period)   # the pipeline's calibration table
+        self.pipe.warm_up()                     # compiled kernels loaded now, not in the first tick
         self.neutral = self.out.neutral
         self.log_path = Path(log_path) if log_path else None
         self.log = None
@@ -130,11 +163,23 @@ class Daemon:
         self._last_status = -math.inf
         self._last_tm = -math.inf
         self._tm_period = 1.0 / cfg.telemetry.rate_hz
+        self._stale_pos_s = cfg.failsafes["stale_position"].threshold
+        self._stale_imu_s = cfg.failsafes["stale_imu"].threshold
         self._auto = None                        # auto arm/start (`liva-fsw run --sim`): (stage, t)
         self._catch_up = False                   # a real-time clock: the backend catches up each tick
         self.ready = False
         self.neutral_confirmed = False
         self.physics_s = 0.0                     # time spent catching the simulated world up (realtime)
+        # the control thread (see "main loop"): its stop flag, the calls it runs between ticks
+        self._ctl_thread: threading.Thread | None = None
+        self._ctl_task: asyncio.Task | None = None
+        self._ctl_stop = threading.Event()
+        self._ctl_error: BaseException | None = None
+        self._ctl_calls: queue.SimpleQueue = queue.SimpleQueue()
+        self._ctl_lock = threading.Lock()
+        self._ctl_open = False                   # the control thread takes calls (ticking)
+        self.realtime_notes: list[str] = []      # what realtime_setup could and could not do
+        self.realtime_notes_process: list[str] = []   # ... for the daemon's other threads
 
     def say(self, msg: str) -> None:
         if not self.quiet:
@@ -194,8 +239,16 @@ class Daemon:
         """Validate a start request and build its reference: returns (kind, ref_obj, duration)."""
         return mission.build_mission(req, self.cfg.mission, self._current_eta(), self.mission_duration)
 
-    # -- commands (run on the loop, between ticks) -------------------------------------------
+    # -- commands (run on the control thread, between ticks) ----------------------------------
     async def command(self, name: str, req: dict) -> dict:
+        """Run an operator command between two ticks (on the control thread while it ticks, here
+        otherwise); raises if refused (nothing changed then)."""
+        fut = self.between_ticks(lambda: self._command_noted(name, req))
+        if fut is None:
+            return self._command_noted(name, req)
+        return await asyncio.wrap_future(fut)
+
+    def _command_noted(self, name: str, req: dict) -> dict:
         try:
             reply = self._command(name, req)
         except (CommandError, TransitionError, ValueError) as exc:
@@ -207,6 +260,45 @@ class Daemon:
 
     def _command(self, name: str, req: dict) -> dict:
         return commands.handle(self, self.clock.now(), name, req)
+
+    def between_ticks(self, fn) -> concurrent.futures.Future | None:
+        """Hand ``fn()`` to the control thread, which runs it between two ticks
+        (:meth:`_drain_calls`); any thread may call this.  Returns the future of its result, or
+        None when the control thread is not ticking (then the caller runs ``fn`` itself, on the
+        event loop: start-up and shut-down)."""
+        with self._ctl_lock:
+            if not self._ctl_open:
+                return None
+            fut: concurrent.futures.Future = concurrent.futures.Future()
+            self._ctl_calls.put((fut, fn))
+            return fut
+
+    def _drain_calls(self) -> None:
+        """The one place where the control thread runs what other threads handed it (operator
+        commands): between ticks, in order, each to completion."""
+        calls = self._ctl_calls
+        while True:
+            try:
+                fut, fn = calls.get_nowait()
+            except queue.Empty:
+                return
+            if fut.set_running_or_notify_cancel():
+                try:
+                    fut.set_result(fn())
+                except BaseException as exc:       # the caller gets the error; the loop goes on
+                    fut.set_exception(exc)
+
+    def _close_calls(self) -> None:
+        """The control thread stops taking calls; what is still queued is refused."""
+        with self._ctl_lock:
+            self._ctl_open = False
+        while True:
+            try:
+                fut, _fn = self._ctl_calls.get_nowait()
+            except queue.Empty:
+                return
+            if fut.set_running_or_notify_cancel():
+                fut.set_exception(CommandError("the control loop has stopped"))
 
     def status(self, now: float) -> dict:
         return snapshot.status(self, now)
@@ -268,30 +360,34 @@ class Daemon:
         pos = self.position.latest()
         imu_age = now - att.t if att is not None else math.inf
         pos_age = now - pos.t if pos is not None else math.inf
+        # new samples, pushed with their stamps in the pipeline's step (NaN: nothing to push)
+        att_t = pos_t = hold_t = math.nan
+        att_y = pos_y = hold_y = None
         if att is not None and att.t != self._att_t:
             self._att_t = att.t
             if _finite3(att.euler):
-                self.pipe.push_attitude(att.t, att.euler)
-                self.eta_meas[3:] = att.euler
+                att_t, att_y = att.t, _f3(att.euler)
+                self.eta_meas[3:] = att_y
             else:
                 finite_ok, detail = False, "IMU sample"
         if pos is not None and pos.t != self._pos_t:
             self._pos_t = pos.t
             if _finite3(pos.xyz):
-                self.pipe.push_position(pos.t, pos.xyz)
-                self.eta_meas[:3] = pos.xyz
+                pos_t, pos_y = pos.t, _f3(pos.xyz)
+                self.eta_meas[:3] = pos_y
             else:
                 finite_ok, detail = False, "position fix"
         mode = self.sm.mode
         action = self.action if mode == Mode.ABORT else None
         # "hold with the sensors left": no position -> keep the estimator alive at the held
         # position and take the position axes out of the wrench (attitude-only hold)
-        pos_stale = pos_age > self.cfg.failsafes["stale_position"].threshold
-        imu_stale = imu_age > self.cfg.failsafes["stale_imu"].threshold
+        pos_stale = pos_age > self._stale_pos_s
+        imu_stale = imu_age > self._stale_imu_s
         if action in ("hold", "surface") and pos_stale and self.hold_ref is not None:
-            self.pipe.push_position(now, self.hold_ref[0, :3])
-        ref = self.reference_at(now)
-        out = self.pipe.tick(now, ref, dt=dt, hold=True)   # what went out is recorded by self.out
+            hold_t, hold_y = now, np.ascontiguousarray(self.hold_ref[0, :3], dtype=float)
+        ref = _ref66(self.reference_at(now))
+        # one compiled call: the pushes, then the tick; what went out is recorded by self.out
+        out = self.pipe.step(now, dt, ref, att_t, att_y, pos_t, pos_y, hold_t, hold_y, hold=True)
         if not out.ok and mode != Mode.BOOT and self.stats.ticks > 50:
             finite_ok, detail = False, detail or "pipeline (estimate/control/allocation)"
         self.last_out = out
@@ -309,7 +405,7 @@ class Daemon:
                 pwm = self.vehicle.thrusters.force_to_pwm(F)
             else:
                 pwm = out.pwm_us
-        if not np.isfinite(pwm).all():
+        if not math.isfinite(sum(pwm.tolist())):     # (a NaN or an inf anywhere makes the sum so)
             pwm = self.neutral
             finite_ok, detail = False, "PWM"
         self.last_pwm = pwm
@@ -353,68 +449,135 @@ class Daemon:
         self.t_mission_now = t_m if self.sm.mode == Mode.MISSION else -1.0
 
     # -- main loop -----------------------------------------------------------------------
-    async def _control_loop(self) -> None:
-        from liva_fsw.app.flightlog import TickRecord
+    # On a real-time clock the loop runs on its own thread ("control"): absolute-deadline waits
+    # (clock.wait_until), real-time priority and CPU affinity where permitted, the collector off
+    # while it ticks; asyncio keeps the I/O around it (signals, start-up and shut-down).  On a fast
+    # (simulated) clock it runs as a task on the event loop, in lock-step with it: simulated time
+    # moves only when the loop advances it.  Either way one tick is _loop_step(), and operator
+    # commands reach the loop through between_ticks() and run in _drain_calls() between two ticks.
+    def _control_thread(self) -> None:
+        try:
+            self.realtime_notes = realtime_setup(self.cfg.rt_priority, self.cfg.cpu_affinity)
+            st = self._loop_begin()
+            wait, fast_clock, flying, stop = self.clock.wait_until, self.clock.kind == "fast", _FLYING, self._ctl_stop
+            gc_off = self.cfg.gc_freeze
+            if gc_off:
+                gc.disable()                      # frozen start-up objects; young ones collected below
+            next_gc = time.monotonic() + 1.0
+            try:
+                while not stop.is_set():
+                    wait(st.t_next, fast=fast_clock and self.sm.mode in flying)
+                    self._loop_step(st)
+                    if gc_off and time.monotonic() >= next_gc:
+                        gc.collect(0)             # the young generation, once a second, between ticks
+                        next_gc = time.monotonic() + 1.0
+            finally:
+                if gc_off:
+                    gc.enable()
+        except BaseException as exc:             # every way out goes through run() -> _shutdown
+            self._ctl_error = exc
+        finally:
+            self._close_calls()
+            loop = self._loop
+            if loop is not None and not loop.is_closed():
+                try:
+                    loop.call_soon_threadsafe(self._stop_event.set)
+                except RuntimeError:
+                    pass
+
+    async def _control_task(self) -> None:
+        gc_off = self.cfg.gc_freeze
+        try:
+            st = self._loop_begin()
+            fast_clock, flying, stop = self.clock.kind == "fast", _FLYING, self._ctl_stop
+            if gc_off:
+                gc.disable()                      # as on the control thread: young ones collected below
+            next_gc = time.monotonic() + 1.0
+            while not stop.is_set():
+                await self.clock.sleep_until(st.t_next, fast=fast_clock and self.sm.mode in flying)
+                self._loop_step(st)
+                if gc_off and time.monotonic() >= next_gc:
+                    gc.collect(0)
+                    next_gc = time.monotonic() + 1.0
+        finally:
+            if gc_off:
+                gc.enable()
+            self._close_calls()
+
+    def _loop_begin(self) -> "_LoopState":
+        now = self.clock.now()
+        st = _LoopState(t_next=now + self.period, last=now)
+        self._t_next = st.t_next
+        return st
+
+    def _loop_step(self, st: "_LoopState") -> None:
+        """One pass of the loop, just after the wait for ``st.t_next``: skip missed deadlines,
+        catch the simulated world up (real-time simulation), tick with the measured dt, timing,
+        then what follows the tick and the calls handed over since the last one."""
         period = self.period
         now = self.clock.now()
-        t_next = now + period
-        self._t_next = t_next
-        last = now
-        last_start = None
-        fast_clock = self.clock.kind == "fast"
-        while not self._stop_event.is_set():
-            # a fast clock advances without sleeping while the vehicle flies (armed, mission, abort)
-            fast = fast_clock and self.sm.mode in (Mode.MISSION, Mode.ARMED, Mode.ABORT)
-            await self.clock.sleep_until(t_next, fast=fast)
-            now = self.clock.now()
-            late = now - t_next
-            if late >= period:                     # missed deadlines: skip them, no burst
-                missed = int(late // period)
-                self.stats.skipped += missed
-                t_next += missed * period
-            self._t_next = t_next
-            if self._catch_up:                   # real-time simulation: the truth catches up first
-                p0 = time.perf_counter()
-                self.backend.catch_up(now)
-                self.physics_s += time.perf_counter() - p0
-            c0 = time.perf_counter()
-            dt = now - last
-            last = now
-            self.tick(now, dt if dt > 0 else period)
-            compute = time.perf_counter() - c0
-            if last_start is not None:
-                self.stats.add((now - last_start) - period * (1 + (0 if late < period else int(late // period))),
-                               compute, max(0.0, late))
-            last_start = now
-            t_next += period
-            self._t_next = t_next
-            if self.log is not None:
-                rec = TickRecord(now, self.t_mission_now, dt, self.sm.mode.value, self.action or "",
-                                 self.eta_meas.copy(), self.last_out, self.last_ref, self.last_pwm,
-                                 self.thrusters.output(), now - self._att_t, now - self._pos_t, compute, max(0.0, late),
-                                 self.backend.true_eta())
-                self.log.tick(rec)
-            # watchdog: only from here, only while healthy ticking (no overrun streak)
-            if self.notifier.enabled:
-                wall = time.monotonic()
-                if self._watchdog_period and wall - self._last_wd >= self._watchdog_period / 2 and compute < period:
-                    self.notifier.watchdog()
-                    self._last_wd = wall
-                if wall - self._last_status >= self.cfg.status_interval_s:
-                    s = self.stats.summary_every(now)
-                    self.notifier.status(
-                        f"{self.sm.mode.value}{'/' + self.action if self.action else ''} "
-                        f"{1 / period:.0f} Hz ticks={s['ticks']} overruns={s['overruns']} skipped={s['skipped']} "
-                        f"p99_err={s.get('period_err_p99_us', 0):.0f}us")
-                    self._last_status = wall
-            if self.telemetry is not None and now - self._last_tm >= self._tm_period:
-                self._last_tm = now
-                self.telemetry.offer(snapshot.telemetry(self, now))
-            if self._auto is not None:
-                self._auto_step(now)
-            if (self.sm.mode == Mode.ABORT and self.cfg.sim is not None and self.cfg.sim.exit_when_done
-                    and now - self.sm.since > 3.0):
-                self.request_stop(f"mission aborted ({self.action})")
+        late = now - st.t_next
+        missed = int(late // period) if late >= period else 0
+        if missed:                                # missed deadlines: skip them, no burst
+            self.stats.skipped += missed
+            st.t_next += missed * period
+        self._t_next = st.t_next
+        if self._catch_up:                        # real-time simulation: the truth catches up first
+            p0 = time.perf_counter()
+            self.backend.catch_up(now)
+            self.physics_s += time.perf_counter() - p0
+        c0 = time.perf_counter()
+        dt = now - st.last
+        st.last = now
+        self.tick(now, dt if dt > 0 else period)
+        compute = time.perf_counter() - c0
+        prev_start = st.last_start
+        st.last_start = now
+        st.t_next += period
+        self._t_next = st.t_next
+        self._after_tick(now, dt, compute, late)
+        self._drain_calls()
+        # the loop's statistics take the whole pass (tick, log and telemetry hand-off, calls):
+        # what a tick costs the loop; the log records the tick itself (compute)
+        if prev_start is not None:
+            self.stats.add((now - prev_start) - period * (1 + missed), time.perf_counter() - c0, max(0.0, late))
+
+    def _after_tick(self, now: float, dt: float, compute: float, late: float) -> None:
+        """What follows a tick: the log record, the watchdog and status, telemetry, auto steps."""
+        self._log_tick(now, dt, compute, late)
+        if self.notifier.enabled:
+            self._notify(compute)
+        if self.telemetry is not None and now - self._last_tm >= self._tm_period:
+            self._last_tm = now
+            self.telemetry.offer(snapshot.telemetry(self, now))
+        if self._auto is not None:
+            self._auto_step(now)
+        if (self.sm.mode == Mode.ABORT and self.cfg.sim is not None and self.cfg.sim.exit_when_done
+                and now - self.sm.since > 3.0):
+            self.request_stop(f"mission aborted ({self.action})")
+
+    def _log_tick(self, now: float, dt: float, compute: float, late: float) -> None:
+        """The tick record to the flight log's writer thread (a non-blocking hand-off)."""
+        if self.log is not None:
+            from liva_fsw.app.flightlog import TickRecord
+            self.log.tick(TickRecord(now, self.t_mission_now, dt, self.sm.mode.value, self.action or "",
+                                     self.eta_meas.copy(), self.last_out, self.last_ref, self.last_pwm,
+                                     self.thrusters.output(), now - self._att_t, now - self._pos_t, compute,
+                                     max(0.0, late), self.backend.true_eta()))
+
+    def _notify(self, compute: float) -> None:
+        """Watchdog: only from here, only while healthy ticking (no overrun); STATUS= lines."""
+        wall = time.monotonic()
+        if self._watchdog_period and wall - self._last_wd >= self._watchdog_period / 2 and compute < self.period:
+            self.notifier.watchdog()
+            self._last_wd = wall
+        if wall - self._last_status >= self.cfg.status_interval_s:
+            s = self.stats.summary_every(self.clock.now())
+            self.notifier.status(
+                f"{self.sm.mode.value}{'/' + self.action if self.action else ''} "
+                f"{1 / self.period:.0f} Hz ticks={s['ticks']} overruns={s['overruns']} skipped={s['skipped']} "
+                f"p99_err={s.get('period_err_p99_us', 0):.0f}us")
+            self._last_status = wall
 
     def _auto_step(self, now: float) -> None:
         """Auto arm, then start, for ``liva-fsw run --sim`` on a fresh machine."""
@@ -436,13 +599,29 @@ class Daemon:
             self._auto = (stage, now + 0.5)
 
     def request_stop(self, reason: str) -> None:
+        """Stop the daemon (any thread): the control thread ends after its tick, then run()
+        goes through the shut-down path."""
         if self.stop_reason is None:
             self.stop_reason = reason
-        if self._stop_event is not None:
-            self._stop_event.set()
+        self._ctl_stop.set()
+        if self._stop_event is not None and self._loop is not None:
+            try:
+                on_loop = asyncio.get_running_loop() is self._loop
+            except RuntimeError:
+                on_loop = False
+            if on_loop:
+                self._stop_event.set()
+            else:
+                try:
+                    self._loop.call_soon_threadsafe(self._stop_event.set)
+                except RuntimeError:           # the event loop is closed: nothing waits any more
+                    pass
 
     def _submit(self, name: str, req: dict) -> dict:
-        fut = asyncio.run_coroutine_threadsafe(self.command(name, req), self._loop)
+        """A command from another thread (zenoh): run between ticks, reply within 5 s."""
+        fut = self.between_ticks(lambda: self._command_noted(name, req))
+        if fut is None:
+            fut = asyncio.run_coroutine_threadsafe(self.command(name, req), self._loop)
         return fut.result(timeout=5.0)
 
     async def _confirm_neutral(self, timeout: float) -> bool:
@@ -491,9 +670,9 @@ class Daemon:
                 self._loop.add_signal_handler(sig, self.request_stop, signal.Signals(sig).name)
             except (NotImplementedError, RuntimeError):
                 pass
-        loop_task = None
         try:
             self.notifier.status("starting drivers")
+            self._rt_process_setup()
             await self._startup()
             self._transition("booted", "drivers up, neutral confirmed")
             if self.cfg.sim is not None and self.cfg.sim.auto_arm:
@@ -505,35 +684,67 @@ class Daemon:
             # threads: CPython only forces a switch every switch interval (5 ms by default)
             self._old_switch = sys.getswitchinterval()
             sys.setswitchinterval(self.cfg.gil_switch_interval_s)
-            loop_task = asyncio.create_task(self._control_loop(), name="control-loop")
+            self._start_control_loop()
             # READY once the loop has really ticked
-            while self.stats.ticks < 10 and not loop_task.done():
+            while self.stats.ticks < 10 and self._control_alive():
                 await asyncio.sleep(0.001 if self.clock.kind == "realtime" else 0)
-            if not loop_task.done():
+            if self._control_alive():
                 self.ready = True
                 self.notifier.ready(f"ticking at {self.cfg.control_rate_hz:g} Hz, state {self.sm.mode.value}")
                 self.say(f"ready: {self.cfg.control_rate_hz:g} Hz loop, ESC at {self.cfg.esc_rate_hz:g} Hz, "
                          f"clock {self.clock.kind}, vehicle '{self.cfg.vehicle_id}'"
-                         + (f", log {self.log_path}" if self.log_path else ""))
-            stop_wait = asyncio.create_task(self._stop_event.wait())
-            done, _ = await asyncio.wait({loop_task, stop_wait}, return_when=asyncio.FIRST_COMPLETED)
-            stop_wait.cancel()
-            if loop_task in done and loop_task.exception() is not None:
-                raise loop_task.exception()
+                         + (f", log {self.log_path}" if self.log_path else "")
+                         + (f"; control thread: {', '.join(self.realtime_notes)}" if self.realtime_notes else "")
+                         + (f"; other threads: {', '.join(self.realtime_notes_process)}"
+                            if self.realtime_notes_process else ""))
+            await self._stop_event.wait()
+            await self._join_control_loop()
+            if self._ctl_error is not None:
+                raise self._ctl_error
         except Exception as exc:
             self.exit_code = EXIT_ERROR
             self.stop_reason = self.stop_reason or f"error: {type(exc).__name__}: {exc}"
             self.note(f"unhandled exception: {type(exc).__name__}: {exc}", level="fatal", kind="error",
                       traceback=traceback.format_exc())
         finally:
-            if loop_task is not None and not loop_task.done():
-                loop_task.cancel()
-                try:
-                    await loop_task
-                except (asyncio.CancelledError, Exception):
-                    pass
+            await self._join_control_loop()
             await self._shutdown()
         return self.exit_code
+
+    def _start_control_loop(self) -> None:
+        """The control thread on a real-time clock, a task on the event loop on a fast one."""
+        with self._ctl_lock:
+            self._ctl_open = True
+        if self.clock.kind == "realtime":
+            self._ctl_thread = threading.Thread(target=self._control_thread, name="control", daemon=True)
+            self._ctl_thread.start()
+        else:
+            self._ctl_task = asyncio.create_task(self._control_task(), name="control-loop")
+            self._ctl_task.add_done_callback(lambda _t: self._stop_event.set())
+
+    def _control_alive(self) -> bool:
+        if self._ctl_thread is not None:
+            return self._ctl_thread.is_alive()
+        return self._ctl_task is not None and not self._ctl_task.done()
+
+    async def _join_control_loop(self) -> None:
+        """Stop the control loop and wait for it (its current tick ends first)."""
+        self._ctl_stop.set()
+        th, task = self._ctl_thread, self._ctl_task
+        if th is not None:
+            while th.is_alive():
+                await asyncio.sleep(0.001)
+        if task is not None:
+            if not task.done():
+                try:
+                    await task
+                except asyncio.CancelledError:
+                    pass
+                except Exception as exc:
+                    if self._ctl_error is None:
+                        self._ctl_error = exc
+            elif not task.cancelled() and task.exception() is not None and self._ctl_error is None:
+                self._ctl_error = task.exception()
 
     async def _shutdown(self) -> None:
         loop = asyncio.get_running_loop()
@@ -578,6 +789,34 @@ class Daemon:
         self.notifier.close()
         if getattr(self, "_old_switch", None):
             sys.setswitchinterval(self._old_switch)
+        self._rt_process_restore()
+
+    def _rt_process_setup(self) -> None:
+        """With ``rt_priority`` on a real-time clock: the daemon's other threads (the log writer,
+        zenoh's, the drivers', started after this from the main thread and inheriting its policy)
+        get SCHED_FIFO ``rt_priority - 10`` (at least 1), below the control thread.  They hold the
+        GIL the control thread needs: at normal priority any other process on the machine could
+        preempt one of them while it holds the GIL, and the control thread would wait on it
+        (priority inversion through the GIL, measured by ``liva-fsw bench loop``).  The main
+        thread's policy is put back by the shut-down."""
+        self._rt_saved = None
+        if not self.cfg.rt_priority or self.clock.kind != "realtime" or not hasattr(os, "sched_getscheduler"):
+            return
+        try:
+            self._rt_saved = (os.sched_getscheduler(0), os.sched_getparam(0))
+        except OSError:
+            return
+        notes = realtime_setup(max(1, self.cfg.rt_priority - 10), ())
+        self.realtime_notes_process = [n for n in notes if "SCHED_FIFO" in n]
+
+    def _rt_process_restore(self) -> None:
+        saved = getattr(self, "_rt_saved", None)
+        if saved is not None:
+            try:
+                os.sched_setscheduler(0, saved[0], saved[1])
+            except OSError:
+                pass
+            self._rt_saved = None
 
 
 def run_daemon(daemon: Daemon) -> int:
