@@ -136,6 +136,26 @@ def load_map(path: str | Path | None = None) -> PoolMap:
     return parse_map(load_toml(path), path)
 
 
+def _pool_box(root: Section, file) -> PoolBox:
+    p = root.sub("pool")
+    xr = p.vector("x_range_m", 2, lo=-10000.0, hi=10000.0)
+    yr = p.vector("y_range_m", 2, lo=-10000.0, hi=10000.0)
+    for key, r in (("x_range_m", xr), ("y_range_m", yr)):
+        if not r[1] > r[0]:
+            raise ConfigError(file, f"pool.{key}", r.tolist(), "[min, max] with max > min")
+    floor_z = p.number("floor_z_m", lo=-10000.0, hi=10000.0)
+    surface_z = p.number("surface_z_m", lo=-10000.0, hi=10000.0)
+    if not surface_z < floor_z:
+        raise ConfigError(file, "pool.surface_z_m", surface_z, f"a number < pool.floor_z_m ({floor_z:g}): z points down")
+    return PoolBox((float(xr[0]), float(xr[1])), (float(yr[0]), float(yr[1])), floor_z, surface_z)
+
+
+def load_pool_box(path: str | Path) -> PoolBox:
+    """Only the ``[pool]`` box of a map file (the daemon checks waypoints against it)."""
+    path = Path(path)
+    return _pool_box(Section(load_toml(path), path), path)
+
+
 def parse_map(doc: dict, file: str | Path | None = "<map>") -> PoolMap:
     """Validate a parsed map document; every error names file, key, value and what is allowed."""
     root = Section(doc, file)
@@ -148,17 +168,7 @@ def parse_map(doc: dict, file: str | Path | None = "<map>") -> PoolMap:
         raise ConfigError(file, "map.dictionary", dict_name,
                           "an OpenCV predefined ArUco dictionary name such as DICT_4X4_1000, DICT_5X5_250, DICT_APRILTAG_36h11")
     side = m.number("marker_side_m", lo=0.01, hi=5.0)
-    p = root.sub("pool")
-    xr = p.vector("x_range_m", 2)
-    yr = p.vector("y_range_m", 2)
-    for key, r in (("x_range_m", xr), ("y_range_m", yr)):
-        if not r[1] > r[0]:
-            raise ConfigError(file, f"pool.{key}", r.tolist(), "[min, max] with max > min")
-    floor_z = p.number("floor_z_m")
-    surface_z = p.number("surface_z_m")
-    if not surface_z < floor_z:
-        raise ConfigError(file, "pool.surface_z_m", surface_z, f"a number < pool.floor_z_m ({floor_z:g}): z points down")
-    pool = PoolBox((float(xr[0]), float(xr[1])), (float(yr[0]), float(yr[1])), floor_z, surface_z)
+    pool = _pool_box(root, file)
     markers: dict[int, Marker] = {}
     entries = root.sub_list("marker") if root.has("marker") else []
     if not entries:
@@ -173,8 +183,10 @@ def parse_map(doc: dict, file: str | Path | None = "<map>") -> PoolMap:
         rpy = np.radians(sec.vector("rpy_deg", 3, lo=-360.0, hi=360.0))
         s = sec.number("side_m", side, lo=0.01, hi=5.0)
         mk = Marker(mid, pos, R_from_euler(rpy), s)
+        where = sec.prefix.rstrip(".")
+        _check_marker_in_pool(file, where, mk, pool)
         markers[mid] = mk
-        first_key[mid] = sec.prefix.rstrip(".")
+        first_key[mid] = where
     # Overlapping markers cannot both be printed: reject centres closer than a side.
     ids = sorted(markers)
     P = np.array([markers[i].position for i in ids])
@@ -187,7 +199,45 @@ def parse_map(doc: dict, file: str | Path | None = "<map>") -> PoolMap:
                 raise ConfigError(file, f"{first_key[ids[b]]}.position_m", mb.position.tolist(),
                                   f"a position that does not overlap marker {ids[a]} at {ma.position.tolist()} "
                                   f"(centres must be at least one side apart)")
+    root.finish()             # a misspelt key (rpy_dg, side_mm) is an error, never a silent default
     return PoolMap(dict_name, side, pool, markers, str(file))
+
+
+# inward normals of the faces (the way a marker on that face must face: into the water)
+_FACE_PLANES = (("floor", 2, "floor_z", np.array([0.0, 0.0, -1.0])),
+                ("north wall", 0, "x1", np.array([-1.0, 0.0, 0.0])),
+                ("south wall", 0, "x0", np.array([1.0, 0.0, 0.0])),
+                ("east wall", 1, "y1", np.array([0.0, -1.0, 0.0])),
+                ("west wall", 1, "y0", np.array([0.0, 1.0, 0.0])))
+
+
+def _check_marker_in_pool(file, where: str, m: Marker, pool: PoolBox, tol: float = 1e-3) -> None:
+    """A marker must lie inside the pool box (not beyond a wall, below the floor or above the
+    surface), and one that lies on a wall or the floor must face into the water (its printed
+    face's normal, the marker z axis, pointing into the pool): the camera can never see it
+    otherwise, and it would be a typo in rpy_deg."""
+    (x0, x1), (y0, y1) = pool.x_range, pool.y_range
+    x, y, z = (float(v) for v in m.position)
+    key = f"{where}.position_m"
+    if not x0 - tol <= x <= x1 + tol:
+        raise ConfigError(file, key, m.position.tolist(), f"inside the pool: x in [{x0:g}, {x1:g}] m (pool.x_range_m)")
+    if not y0 - tol <= y <= y1 + tol:
+        raise ConfigError(file, key, m.position.tolist(), f"inside the pool: y in [{y0:g}, {y1:g}] m (pool.y_range_m)")
+    if z > pool.floor_z + tol:
+        raise ConfigError(file, key, m.position.tolist(),
+                          f"not below the floor: z <= pool.floor_z_m = {pool.floor_z:g} m (z points down)")
+    if z < pool.surface_z - tol:
+        raise ConfigError(file, key, m.position.tolist(),
+                          f"under water: z >= pool.surface_z_m = {pool.surface_z:g} m (z points down)")
+    values = {"floor_z": pool.floor_z, "x0": x0, "x1": x1, "y0": y0, "y1": y1}
+    n = m.R[:, 2]
+    for face, axis, which, inward in _FACE_PLANES:
+        if abs(float(m.position[axis]) - values[which]) <= tol:
+            if float(n @ inward) < 0.9:        # within ~25 deg of facing straight into the water
+                raise ConfigError(file, f"{where}.rpy_deg", [round(float(a), 6) for a in np.degrees(euler_from_R(m.R))],
+                                  f"a marker on the {face} facing into the water (its printed face points "
+                                  f"{'into the ' + face if float(n @ inward) < -0.9 else 'sideways'}; "
+                                  f"e.g. rpy_deg = {[round(float(a), 6) + 0.0 for a in np.degrees(euler_from_R(FACE_ROTATIONS[face.split()[0]]))]})")
 
 
 def floor_grid(*, dictionary: str = "DICT_4X4_1000", marker_side_m: float = 0.20, spacing_m: float = 0.35,

@@ -14,6 +14,7 @@ import dataclasses
 import json
 import sys
 
+from liva_fsw.app.cli.ranges import bounded
 from liva_fsw.core.constants import KINDS, SCENARIOS, TRAJECTORIES
 
 
@@ -23,14 +24,14 @@ def register(sub) -> None:
     p.add_argument("--sim", action="store_true", help="simulated backend (default config daemon_sim.toml)")
     p.add_argument("--controller", choices=KINDS, help="override daemon.controller")
     p.add_argument("--scenario", choices=SCENARIOS, help="override sim.scenario")
-    p.add_argument("--seed", type=int, help="override sim.seed")
-    p.add_argument("--duration", type=float, help="mission duration [s] (override mission.duration_s)")
+    p.add_argument("--seed", type=bounded("--seed", 0, 2**32 - 1, integer=True), help="override sim.seed")
+    p.add_argument("--duration", type=bounded("--duration", 0.0, 86400.0, lo_open=True, unit="s"), help="mission duration [s] (override mission.duration_s)")
     p.add_argument("--trajectory", choices=TRAJECTORIES, help="override mission.trajectory")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--realtime", action="store_true", help="simulated clock at wall-clock rate")
     g.add_argument("--fast", action="store_true", help="simulated clock as fast as the CPU allows (default for --sim)")
-    p.add_argument("--rate", type=float, help="override daemon.control_rate_hz")
-    p.add_argument("--esc-rate", type=float, help="override daemon.esc_rate_hz")
+    p.add_argument("--rate", type=bounded("--rate", 1.0, 2000.0, unit="Hz"), help="override daemon.control_rate_hz")
+    p.add_argument("--esc-rate", type=bounded("--esc-rate", 1.0, 2000.0, unit="Hz"), help="override daemon.esc_rate_hz")
     p.add_argument("--log", help="flight log file (default: <log.dir>/<vehicle>-<time>.mcap)")
     p.add_argument("--no-log", action="store_true", help="write no flight log")
     p.add_argument("--listen", action="append", help="zenoh listen endpoint (repeatable; overrides telemetry.listen)")
@@ -40,7 +41,9 @@ def register(sub) -> None:
     p.add_argument("--stay", action="store_true", help="--sim: keep running after the mission (until SIGTERM)")
     p.add_argument("--json", action="store_true", help="print the final metrics as JSON on stdout")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
-    p.add_argument("--check", action="store_true", help="validate the config (and driver names) and exit")
+    p.add_argument("--check", action="store_true",
+                   help="validate the config, build the drivers, open and close every device, the zenoh session "
+                        "and the log folder, and exit")
     p.set_defaults(func=run)
 
 
@@ -108,14 +111,31 @@ def build_config(args):
     return cfg.with_(**kw)
 
 
+def run_check(cfg, args) -> int:
+    """``--check``: liva_fsw/app/check.py opens and closes what a start would."""
+    from liva_fsw.app.check import check_all
+    backend = _backend(cfg)
+    done = check_all(cfg, backend, log_path=None if args.no_log else args.log)
+    print(f"{cfg.file}: OK (vehicle {cfg.vehicle_id}, {cfg.control_rate_hz:g} Hz loop, ESC {cfg.esc_rate_hz:g} Hz, "
+          f"drivers {cfg.attitude.name}/{cfg.position.name}/{cfg.thrusters.name}, controller {cfg.controller}; "
+          f"checked: {'; '.join(done)})")
+    return 0
+
+
+def _backend(cfg):
+    if cfg.sim is not None:         # a [sim] section: the simulated vehicle
+        from liva_fsw.sim.backend import SimBackend
+        return SimBackend(cfg)
+    from liva_fsw.core.ports import Backend
+    return Backend()                # the vehicle
+
+
 def run(args) -> int:
     from liva_fsw.app.daemon import Daemon, run_daemon
 
     cfg = build_config(args)
     if args.check:
-        print(f"{cfg.file}: OK (vehicle {cfg.vehicle_id}, {cfg.control_rate_hz:g} Hz loop, ESC {cfg.esc_rate_hz:g} Hz, "
-              f"drivers {cfg.attitude.name}/{cfg.position.name}/{cfg.thrusters.name}, controller {cfg.controller})")
-        return 0
+        return run_check(cfg, args)
     backend = None                  # the vehicle (liva_fsw.core.ports.Backend)
     if cfg.sim is not None:         # a [sim] section: the simulated vehicle
         from liva_fsw.sim.backend import SimBackend

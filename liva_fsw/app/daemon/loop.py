@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import copy
 import gc
 import json
 import math
@@ -52,7 +53,7 @@ import numpy as np
 
 from liva_fsw.app.daemon import commands, mission, snapshot
 from liva_fsw.app.daemon.clock import clock_for, new_event_loop, realtime_setup
-from liva_fsw.app.daemon.commands import CommandError
+from liva_fsw.app.daemon.commands import CommandError, CommandIntake
 from liva_fsw.app.daemon.config import DaemonConfig
 from liva_fsw.app.daemon.failsafe import FailsafeMonitor, Snapshot, stronger
 from liva_fsw.app.daemon.output import Output
@@ -114,7 +115,12 @@ class Daemon:
         self.quiet = quiet
         self.vehicle = load_vehicle(cfg.vehicle_file)
         self.gains = load_gains(cfg.controller, cfg.gains_file)
+        self.flying_gains = copy.deepcopy(self.gains)   # set_gains moves within a factor of these
         self.pipe = ControlPipeline(self.vehicle, self.gains, cfg.controller, cfg.dt)
+        # dt cap: a late tick integrates at most this much (the observer's explicit Euler step and
+        # the integrals stay in their stable range whatever the stall)
+        self.pipe.max_dt = max(cfg.dt, min(10.0 * cfg.dt, 0.05))
+        self.intake = CommandIntake(cfg.telemetry.commands, prepare=self._prepare_command)
         self.period = cfg.dt
         self.esc_period = 1.0 / cfg.esc_rate_hz
         self.notifier = notifier if notifier is not None else Notifier()
@@ -165,6 +171,9 @@ class Daemon:
         self._tm_period = 1.0 / cfg.telemetry.rate_hz
         self._stale_pos_s = cfg.failsafes["stale_position"].threshold
         self._stale_imu_s = cfg.failsafes["stale_imu"].threshold
+        fs_stall = cfg.failsafes.get("loop_stall")
+        self._stall_threshold = fs_stall.threshold if fs_stall is not None else 0.5
+        self._fail_grace = max(self.gains.window_position_s, self.gains.window_attitude_s) + 10 * self.period + 0.05
         self._auto = None                        # auto arm/start (`liva-fsw run --sim`): (stage, t)
         self._catch_up = False                   # a real-time clock: the backend catches up each tick
         self.ready = False
@@ -180,13 +189,23 @@ class Daemon:
         self._ctl_open = False                   # the control thread takes calls (ticking)
         self.realtime_notes: list[str] = []      # what realtime_setup could and could not do
         self.realtime_notes_process: list[str] = []   # ... for the daemon's other threads
+        self.stalls = 0                          # ticks that came a loop_stall threshold late
+        self.reinits = 0                         # estimator + observer re-initialisations
+        self._fail_since: float | None = None    # the pipeline has failed since (sensors fresh)
+        self._last_reinit = -math.inf
+        self._last_refusal_note = -math.inf
+        self._loop_gap = 0.0
 
     def say(self, msg: str) -> None:
         if not self.quiet:
             print(f"[liva-fsw] {msg}", file=sys.stderr, flush=True)
 
+    NOTE_MAX_CHARS = 400
+
     def note(self, message: str, *, level: str = "info", kind: str = "note", **extra) -> None:
         t = self.clock.now()
+        if len(message) > self.NOTE_MAX_CHARS:       # never a huge line in the events, log or tm/event
+            message = message[:self.NOTE_MAX_CHARS] + f"... ({len(message)} characters)"
         ev = {"t": t, "kind": kind, "level": level, "message": message, "mode": self.sm.mode.value, **extra}
         self.events.append(ev)
         if len(self.events) > 1000:
@@ -237,20 +256,31 @@ class Daemon:
 
     def build_mission(self, req: dict):
         """Validate a start request and build its reference: returns (kind, ref_obj, duration)."""
-        return mission.build_mission(req, self.cfg.mission, self._current_eta(), self.mission_duration)
+        fs = self.cfg.failsafes["depth_limit"]
+        return mission.build_mission(req, self.cfg.mission, self._current_eta(), self.mission_duration,
+                                     fs.threshold if fs.enabled else math.inf)
+
+    def _prepare_command(self, name: str, req: dict) -> dict:
+        """Off the loop (zenoh's thread): build a start's reference from the current pose, so the
+        loop only checks the state and switches to it."""
+        if name == "start":
+            return {**req, commands.BUILT: self.build_mission(req)}
+        return req
 
     # -- commands (run on the control thread, between ticks) ----------------------------------
     async def command(self, name: str, req: dict) -> dict:
-        """Run an operator command between two ticks (on the control thread while it ticks, here
-        otherwise); raises if refused (nothing changed then)."""
-        fut = self.between_ticks(lambda: self._command_noted(name, req))
+        """Validate and run one command between two ticks (on the control thread while it ticks,
+        here otherwise): the in-process way, for tests and tools; raises if refused (nothing
+        changed then).  Commands over zenoh go through the intake (:meth:`_apply_commands`)."""
+        fut = self.between_ticks(lambda: self._run_command(name, req, validated=False))
         if fut is None:
-            return self._command_noted(name, req)
+            return self._run_command(name, req, validated=False)
         return await asyncio.wrap_future(fut)
 
-    def _command_noted(self, name: str, req: dict) -> dict:
+    def _run_command(self, name: str, req: dict, *, validated: bool) -> dict:
         try:
-            reply = self._command(name, req)
+            now = self.clock.now()
+            reply = commands.apply(self, now, name, req) if validated else commands.handle(self, now, name, req)
         except (CommandError, TransitionError, ValueError) as exc:
             self.note(f"command {name} refused: {exc}", level="warning", kind="command")
             raise
@@ -300,6 +330,30 @@ class Daemon:
             if fut.set_running_or_notify_cancel():
                 fut.set_exception(CommandError("the control loop has stopped"))
 
+    COMMANDS_PER_TICK = 4
+
+    def _apply_commands(self, now: float) -> None:
+        """Between ticks: a few validated requests from the intake, oldest first; then, at most
+        once a second, one note for the commands refused before they reached the loop."""
+        for r in self.intake.take(self.COMMANDS_PER_TICK):
+            try:
+                reply = self._run_command(r.name, r.req, validated=True)
+            except Exception as exc:
+                if not r.future.done():
+                    r.future.set_exception(exc)
+            else:
+                self.intake.stats.applied += 1
+                if not r.future.done():
+                    r.future.set_result(reply)
+        if now - self._last_refusal_note >= 1.0:
+            self._last_refusal_note = now
+            new, last = self.intake.new_refusals()
+            if new:
+                n = sum(new.values())
+                kinds = ", ".join(f"{v} {k}" for k, v in sorted(new.items()))
+                self.note(f"{n} command(s) refused before the loop ({kinds}); last: {last}", level="warning",
+                          kind="command")
+
     def status(self, now: float) -> dict:
         return snapshot.status(self, now)
 
@@ -309,6 +363,18 @@ class Daemon:
         tr = self.sm.fire(event, now, reason, **kw)
         self.note(f"state {tr.src.value} -> {tr.dst.value} ({reason})", kind="transition",
                   src=tr.src.value, dst=tr.dst.value, event=event)
+
+    def reinit_estimation(self, now: float, reason: str) -> None:
+        """A fault (a stall, a pipeline that keeps failing): start the estimator, the observer and
+        the controller states afresh from the newest samples (pushed again at the next tick)."""
+        self.pipe.reset()
+        self._att_t = -math.inf
+        self._pos_t = -math.inf
+        self._fail_since = None
+        self._last_reinit = now
+        self.reinits += 1
+        self.note(f"estimator and observer re-initialised from the newest samples ({reason})",
+                  level="warning", kind="estimator")
 
     def _soft_reset(self) -> None:
         """Clear controller and observer states (not the estimator's samples) before thrust."""
@@ -388,8 +454,17 @@ class Daemon:
         ref = _ref66(self.reference_at(now))
         # one compiled call: the pushes, then the tick; what went out is recorded by self.out
         out = self.pipe.step(now, dt, ref, att_t, att_y, pos_t, pos_y, hold_t, hold_y, hold=True)
-        if not out.ok and mode != Mode.BOOT and self.stats.ticks > 50:
+        # (not while the estimator refills its window after a re-initialisation: no samples yet is
+        # not a non-finite number)
+        if not out.ok and mode != Mode.BOOT and self.stats.ticks > 50 and now - self._last_reinit > self._fail_grace:
             finite_ok, detail = False, detail or "pipeline (estimate/control/allocation)"
+        # a pipeline that keeps failing on fresh samples (a state gone non-finite) starts afresh
+        if out.ok or imu_stale or pos_stale:
+            self._fail_since = None
+        elif self._fail_since is None:
+            self._fail_since = now
+        elif now - self._fail_since > self._fail_grace and now - self._last_reinit > self._fail_grace:
+            self.reinit_estimation(now, f"the pipeline failed for {now - self._fail_since:.2f} s on fresh samples")
         self.last_out = out
         self.last_ref = ref
         # decide the PWM
@@ -428,7 +503,8 @@ class Daemon:
                         finite_detail=detail, pos_error_m=e_pos, att_error_rad=e_att,
                         depth_m=float(out.eta_hat[2]) if out.ok else float(self.eta_meas[2]) if np.isfinite(self.eta_meas[2]) else 0.0,
                         mission_elapsed_s=t_m,
-                        mission_limit_s=self.mission_limit)
+                        mission_limit_s=self.mission_limit, loop_gap_s=self._loop_gap,
+                        holding=mode == Mode.ARMED or (mode == Mode.ABORT and action == "hold"))
         for ev in self.failsafes.update(snap):
             self.note(f"failsafe {ev.name} {ev.kind}: {ev.reason}" + (f" -> {ev.action}" if ev.kind == "triggered" else ""),
                       level="warning" if ev.kind != "resolved" else "info", kind="failsafe",
@@ -529,12 +605,17 @@ class Daemon:
         c0 = time.perf_counter()
         dt = now - st.last
         st.last = now
-        self.tick(now, dt if dt > 0 else period)
+        self._loop_gap = dt
+        if dt > self._stall_threshold:            # a stall: a fault (failsafe loop_stall), then afresh
+            self.stalls += 1
+            self.reinit_estimation(now, f"control loop stalled {dt * 1e3:.0f} ms")
+        self.tick(now, min(dt, self.pipe.max_dt) if dt > 0 else period)
         compute = time.perf_counter() - c0
         prev_start = st.last_start
         st.last_start = now
         st.t_next += period
         self._t_next = st.t_next
+        self._apply_commands(now)                # the intake's validated requests, between ticks
         self._after_tick(now, dt, compute, late)
         self._drain_calls()
         # the loop's statistics take the whole pass (tick, log and telemetry hand-off, calls):
@@ -617,13 +698,6 @@ class Daemon:
                 except RuntimeError:           # the event loop is closed: nothing waits any more
                     pass
 
-    def _submit(self, name: str, req: dict) -> dict:
-        """A command from another thread (zenoh): run between ticks, reply within 5 s."""
-        fut = self.between_ticks(lambda: self._command_noted(name, req))
-        if fut is None:
-            fut = asyncio.run_coroutine_threadsafe(self.command(name, req), self._loop)
-        return fut.result(timeout=5.0)
-
     async def _confirm_neutral(self, timeout: float) -> bool:
         """Command neutral until the board reports neutral on every channel (or timeout)."""
         return await self.out.confirm_neutral(self.clock, self.backend.catch_up if self._catch_up else None, timeout)
@@ -660,7 +734,7 @@ class Daemon:
         if self.cfg.telemetry.enabled:
             from liva_fsw.app.telemetry import Telemetry
             self.telemetry = await loop.run_in_executor(
-                None, lambda: Telemetry(self.cfg.vehicle_id, self.cfg.telemetry, submit=self._submit))
+                None, lambda: Telemetry(self.cfg.vehicle_id, self.cfg.telemetry, intake=self.intake))
 
     async def run(self) -> int:
         self._loop = asyncio.get_running_loop()
@@ -763,6 +837,7 @@ class Daemon:
             if self.exit_code == EXIT_OK:
                 self.exit_code = EXIT_NOT_NEUTRAL
         self.notifier.stopping(f"neutral {'confirmed' if ok else 'NOT confirmed'}; {reason}")
+        self.intake.drain(f"the daemon is stopping ({reason})")
         if self.telemetry is not None:
             try:
                 self.telemetry.event({"t": self.clock.now(), "kind": "shutdown", "message": reason,
