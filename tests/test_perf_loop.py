@@ -105,10 +105,10 @@ def test_thread_loop_skips_missed_deadlines_without_burst(tmp_path):
 
 
 def test_commands_from_other_threads_run_between_ticks_on_the_control_thread(tmp_path):
-    """zenoh's threads hand commands over (_submit); the control thread runs them between two
+    """zenoh's threads hand commands to the intake; the control thread runs them between two
     ticks, in order, and the caller gets the reply (or the refusal)."""
     d = _daemon(tmp_path)
-    orig_tick, orig_cmd = d.tick, d._command
+    orig_tick, orig_cmd = d.tick, d._run_command
     in_tick = threading.Event()
     seen = []
 
@@ -119,17 +119,17 @@ def test_commands_from_other_threads_run_between_ticks_on_the_control_thread(tmp
         finally:
             in_tick.clear()
 
-    def command(name, req):
+    def command(name, req, **kw):
         seen.append((name, threading.current_thread().name, in_tick.is_set()))
-        return orig_cmd(name, req)
+        return orig_cmd(name, req, **kw)
 
-    d.tick, d._command = tick, command
+    d.tick, d._run_command = tick, command
     replies = {}
 
     def operator():                      # what Telemetry's queryable callback does
-        replies["status"] = d._submit("status", {})
+        replies["status"] = d.intake.submit("status", b"{}", client="op").result(timeout=5.0)
         try:
-            d._submit("start", {"trajectory": "r1"})      # not armed: refused
+            d.intake.submit("start", b'{"trajectory": "r1"}', client="op").result(timeout=5.0)  # not armed
         except Exception as exc:           # noqa: BLE001 -- the refusal, as zenoh would reply it
             replies["start"] = exc
 

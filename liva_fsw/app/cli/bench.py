@@ -13,6 +13,7 @@ import sys
 BENCHMARKS: dict[str, str] = {
     "loop": "liva_fsw.app.bench.loop:bench",
     "startup": "liva_fsw.app.bench.startup:bench",
+    "log": "liva_fsw.app.bench.log:bench",
     "sim": "liva_fsw.app.bench.core:bench_sim",
     "tick": "liva_fsw.app.bench.core:bench_tick",
     "daemon_tick": "liva_fsw.app.bench.core:bench_daemon_tick",
