@@ -131,15 +131,20 @@ def test_field_semantics_ch1_8_and_ch9_16(board):
 
 
 def test_override_reaches_the_outputs_in_the_next_main_loop_pass(board):
-    """Twin: ArduSub 4.6 applies an override in the main-loop pass that reads it (400 Hz), not
-    in a 50 Hz task (item 6; the measured rate and latency are `liva-fsw bench mavlink`'s)."""
+    """Twin: ArduSub 4.6 outputs an override in the main-loop pass after the one that read it
+    (a pass starts with the outputs, then reads what arrived): 400 Hz, not a 50 Hz task (item 6;
+    the measured rate and latency are `liva-fsw bench mavlink`'s)."""
+    import bisect
     g = Gcs(board.url)
     try:
         for v in range(1600, 1620):
             g.override(board, ch(v))
         rx = {f[0]: t for t, _, f in board.override_log}
         out = {o[0]: t for t, o in board.output_log}
-        assert all(out[v] == rx[v] for v in range(1600, 1620))     # the same pass (board clock)
+        passes = list(board.pass_log)
+        for v in range(1600, 1620):
+            k = bisect.bisect_right(passes, rx[v])           # the pass after the one that read it
+            assert out[v] == passes[k], v
         assert board.apply_ticks == pytest.approx(board.loop_ticks, abs=2)
     finally:
         g.close()

@@ -126,3 +126,35 @@ def test_board_lost_mid_mission_failsafe_then_neutral_on_reconnect(tmp_path):
     assert len(after) > 5, "the board heard nothing after it came back"
     assert all(all(v == 1500 for v in fields[:6]) for _t, _sys, fields in after)
     assert d.missions_completed == 0 and code is not None
+
+
+@pytest.mark.subprocess
+@pytest.mark.parametrize("monitor", [True, False], ids=["monitor-link", "driver-link"])
+def test_sitl_against_an_external_board(tmp_path, monitor):
+    """`liva-fsw sitl --board URL`: the same flight against a board outside the process -- here
+    the simulated board served on TCP like ArduSub SITL's SERIAL0 (twin: TCP server, a second
+    link for the monitor, ArduSub 4.6's defaults), standing in for a real SITL or bench
+    autopilot.  The plant flies on that board's SERVO_OUTPUT_RAW (a monitor link at up to 333 Hz,
+    or the driver's own link); the board's original parameters come back when the flight ends."""
+    from liva_fsw.sim.ardusub import ArduSubBoard
+    with ArduSubBoard.tcp() as board:
+        mon = board.add_tcp()
+        args = [sys.executable, "-m", "liva_fsw", "sitl", "--board", board.url, "--controller", "pid",
+                "--duration", "6", "--json", "--quiet", "--latency", "--log", str(tmp_path / "ext.mcap"),
+                "--board-params-file", str(tmp_path / "orig.json")]
+        if monitor:
+            args += ["--monitor", mon.url]
+        p = subprocess.run(args, capture_output=True, text=True, timeout=240, cwd=str(tmp_path),
+                           env=dict(os.environ, MAVLINK20="1"))
+        assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-4000:]
+        out = json.loads(p.stdout)
+        m = out["sitl"]
+        assert m["stop_reason"] == "mission complete", m["failsafe_events"]
+        assert m["neutral_confirmed"] is True
+        assert m["board"]["external"] == board.url
+        rep = m["board"]["monitor"]
+        assert rep["shared_with_driver"] is (not monitor) and rep["reports"] > 6 * 40
+        assert len(board.override_log) > 6 * 40 and board.rejected_overrides == 0
+        assert board.param("SERVO1_FUNCTION") == 33            # restored (restore_on_close)
+        assert out["latency"]["imu_frame_to_board_output_seen_by_monitor"]["n"] > 0
+        assert all(0 < m["iae"][a] < 1.0 for a in ("x", "y", "z")), m["iae"]

@@ -18,11 +18,20 @@ In one process:
   start-up), position from the in-process ``sim`` driver (ideal: 1 kHz, no latency, so that the
   comparison with ``liva-fsw sim`` isolates the real transports).
 
+With ``board_url`` (``liva-fsw sitl --board URL``) the same flight runs against an external
+board -- a real ArduSub SITL (``tcp:127.0.0.1:5760``, its SERIAL0) or a bench autopilot on a
+serial port -- instead of the simulated one: the thruster driver talks to it, and the plant is fed
+from that board's SERVO_OUTPUT_RAW, read on an independent monitor link (``monitor_url``, e.g.
+SITL's SERIAL1 ``tcp:127.0.0.1:5762``, at up to 333 Hz) or, without one, on the driver's own link
+(at the driver's SERVO_OUTPUT_RAW rate).  The board's own simulator (SITL's physics) is not used:
+our plant flies on what the board outputs.
+
 Latency probe (``Sitl.latency()``): every PWM the daemon hands to the MAVLink driver is recorded
 with the VN-100 sample the tick used (its TimeStartup); the simulated VN-100 logs when it wrote each
 frame to the pty and the simulated board logs when each override arrived and when its outputs
 changed.  Matching them gives sensor frame written -> override received by the board (and -> the
-board's output), all on CLOCK_MONOTONIC.
+board's output), all on CLOCK_MONOTONIC.  Against an external board only the output side is known
+(when the monitor saw it).
 """
 from __future__ import annotations
 
@@ -78,14 +87,66 @@ class BoardActuator:
         return None
 
 
+class BoardMonitor:
+    """SERVO_OUTPUT_RAW of an external board, for the plant: on an independent monitor link
+    (system id 254, not the board's SYSID_MYGCS, asking for 400 Hz: ArduPilot gives 333) or on
+    the thruster driver's own link (shared: the driver's url and system id)."""
+
+    def __init__(self, url: str, baud: int, on_output, *, shared_options: dict | None = None, clock=time.monotonic):
+        from liva_fsw.core.ports import options_section
+        from liva_fsw.drivers.mavlink.link import MavLink, acquire_link, link_options
+        self.on_output = on_output
+        self.shared = shared_options is not None
+        self.log: deque = deque(maxlen=400000)        # (t_mono, outputs 1..16)
+        self.reports = 0
+        if self.shared:
+            # the very link the thruster driver will acquire (same url and system id): made with the
+            # driver's clock, since the link stamps what the driver judges
+            self.link = acquire_link(link_options(options_section(shared_options, "thrusters")), clock)
+        else:
+            self.link = MavLink(url, baud, sysid=254, compid=190, clock=clock, link_timeout_s=1.0,
+                                heartbeat_timeout_s=3.0)
+        self.url = url
+        self.link.subscribe("SERVO_OUTPUT_RAW", self._on_raw)
+
+    def start(self, timeout_s: float = 15.0) -> "BoardMonitor":
+        self.link.wait_board(timeout_s)
+        if not self.shared:
+            self.link.request_stream("SERVO_OUTPUT_RAW", 400.0)
+        return self
+
+    def _on_raw(self, m, t):
+        pwm = np.array([getattr(m, f"servo{i}_raw", 0) for i in range(1, 17)], dtype=float)
+        self.reports += 1
+        self.log.append((time.monotonic(), tuple(int(v) for v in pwm)))
+        self.on_output(t, pwm)
+
+    def stats(self) -> dict:
+        log = list(self.log)
+        hz = (len(log) - 1) / (log[-1][0] - log[0][0]) if len(log) > 2 and log[-1][0] > log[0][0] else None
+        return {"url": self.url, "shared_with_driver": self.shared, "reports": self.reports,
+                "reports_hz": round(hz, 1) if hz else None}
+
+    def close(self) -> None:
+        from liva_fsw.drivers.mavlink.link import release_link
+        self.link.remove(self._on_raw)
+        if self.shared:
+            release_link(self.link)
+        else:
+            self.link.close()
+
+
 class Sitl:
     """Peers, world and daemon of one SITL flight.  ``start_peers()``, ``make_daemon()``, ``fly()``
-    (or :meth:`run` for all of it), ``close()``."""
+    (or :meth:`run` for all of it), ``close()``.  ``board_url``: an external board instead of the
+    simulated one (``monitor_url``: its independent monitor link; ``board_baud`` for serial)."""
 
     def __init__(self, *, controller: str = "hybrid", scenario: str = "tracking", seed: int = 1,
                  duration_s: float = 100.0, log_path: str | Path | None = None, telemetry: bool = False,
                  quiet: bool = False, vn_output: str = "binary", vn_rate_hz: int = 200,
-                 vn_baud: int = 921600, config: str | None = None, stale_imu_s: float = 0.3):
+                 vn_baud: int = 921600, config: str | None = None, stale_imu_s: float = 0.3,
+                 board_url: str | None = None, board_baud: int = 115200, monitor_url: str | None = None,
+                 board_params_file: str | None = None):
         self.controller, self.scenario, self.seed = controller, scenario, int(seed)
         self.duration_s = float(duration_s)
         self.log_path = log_path
@@ -94,6 +155,9 @@ class Sitl:
         self.vn_output, self.vn_rate_hz, self.vn_baud = vn_output, int(vn_rate_hz), int(vn_baud)
         self.config = config
         self.stale_imu_s = float(stale_imu_s)
+        self.board_url, self.board_baud, self.monitor_url = board_url, int(board_baud), monitor_url
+        self.board_params_file = board_params_file
+        self.monitor: BoardMonitor | None = None
         self.board = None
         self.vn = None
         self.daemon = None
@@ -126,7 +190,11 @@ class Sitl:
         self.vehicle = load_vehicle(None)
         tm = self.vehicle.thrusters
         self.actuator = BoardActuator(tm.n, tm.pwm_neutral_us)
-        self.board = ArduSubBoard.udp(vehicle_state=self._vehicle_state, on_output=self.actuator.on_output).start()
+        if self.board_url is None:
+            self.board = ArduSubBoard.udp(vehicle_state=self._vehicle_state, on_output=self.actuator.on_output).start()
+        elif self.monitor_url is not None:     # the external board's outputs, on an independent link
+            self.monitor = BoardMonitor(self.monitor_url, self.board_baud, self.actuator.on_output).start()
+        # else: on the driver's own link, made with the daemon's clock in make_daemon()
         # factory defaults ($VNYMR at 40 Hz, 115200 baud): the driver configures it at start-up;
         # no noise of its own: the scenario's measurement noise is in the truth
         self.vn = SimVn100(self._truth, noise_euler_deg=0.0, noise_rate=0.0, noise_accel=0.0).start()
@@ -139,9 +207,7 @@ class Sitl:
         tm = self.vehicle.thrusters
         att = DriverSpec("vn100", {"port": self.vn.port, "baud": 115200, "target_baud": self.vn_baud,
                                    "output": self.vn_output, "rate_hz": self.vn_rate_hz})
-        thr = DriverSpec("mavlink", {"url": self.board.url, "params_file": os.path.join(self._tmp, "orig_params.json"),
-                                     "rate_hz": 50.0, "pwm_min_us": tm.pwm_min_us,
-                                     "pwm_neutral_us": tm.pwm_neutral_us, "pwm_max_us": tm.pwm_max_us})
+        thr = DriverSpec("mavlink", self._thruster_options())
         pos = DriverSpec("sim", {"rate_hz": 1000.0, "latency_s": 0.0})
         sim = dataclasses.replace(cfg.sim, clock="realtime", scenario=self.scenario, seed=self.seed,
                                   auto_arm=True, exit_when_done=True)
@@ -163,6 +229,20 @@ class Sitl:
                          gains_file=gains_file,
                          position=pos, sim=sim, mission=mission, telemetry=tel, failsafes=fs)
 
+    def _thruster_options(self) -> dict:
+        tm = self.vehicle.thrusters
+        opts = {"rate_hz": 50.0, "pwm_min_us": tm.pwm_min_us, "pwm_neutral_us": tm.pwm_neutral_us,
+                "pwm_max_us": tm.pwm_max_us}
+        if self.board_url is None:
+            opts.update(url=self.board.url, params_file=os.path.join(self._tmp, "orig_params.json"))
+        else:
+            # an external board keeps its originals where the driver keeps them for the vehicle (never a
+            # temporary directory) and gets them back when the flight ends
+            opts.update(url=self.board_url, baud=self.board_baud, restore_on_close=True, connect_timeout_s=15.0)
+            if self.board_params_file:
+                opts["params_file"] = self.board_params_file
+        return opts
+
     def make_daemon(self):
         from liva_fsw.app.daemon import Daemon
         from liva_fsw.sim.backend import SimBackend
@@ -172,6 +252,9 @@ class Sitl:
         d = Daemon(cfg, backend=backend, log_path=log, quiet=self.quiet)
         w = backend.world                 # built for the in-process position twin
         self.daemon, self.world = d, w
+        if self.board_url is not None and self.monitor is None:
+            self.monitor = BoardMonitor(self.board_url, self.board_baud, self.actuator.on_output,
+                                        shared_options=self._thruster_options(), clock=backend.now)
         self.actuator.world = w
         w.set_actuator(self.actuator)
         # the world steps on its own thread from now on (the daemon's loop also catches it up)
@@ -200,16 +283,20 @@ class Sitl:
         thr.command = command
 
     def describe(self) -> str:
-        port = self.board.transport.port
-        return (f"[sitl] simulated ArduSub board: MAVLink 2 on UDP 127.0.0.1:{port} (driver url {self.board.url})\n"
-                f"[sitl] simulated VN-100: serial port {self.vn.port}")
+        if self.board is None:
+            mon = (f"monitor link {self.monitor_url}" if self.monitor_url else "the driver's own link")
+            head = (f"[sitl] external board: {self.board_url} (the plant feels its SERVO_OUTPUT_RAW, read on {mon})")
+        else:
+            port = self.board.transport.port
+            head = f"[sitl] simulated ArduSub board: MAVLink 2 on UDP 127.0.0.1:{port} (driver url {self.board.url})"
+        return head + f"\n[sitl] simulated VN-100: serial port {self.vn.port}"
 
     def fly(self) -> int:
         from liva_fsw.app.daemon import run_daemon
         return run_daemon(self.daemon)
 
     def close(self) -> None:
-        for p in (self.vn, self.board):
+        for p in (self.vn, self.board, self.monitor):
             if p is not None:
                 try:
                     p.close()
@@ -228,8 +315,9 @@ class Sitl:
         met.update(stop_reason=d.stop_reason, neutral_confirmed=bool(d.neutral_confirmed),
                    missions_completed=d.missions_completed, timing=d.stats.summary(),
                    drivers={"attitude": _jsonable(d.attitude.stats()), "thrusters": _jsonable(d.thrusters.stats())},
-                   board={"apply_ticks": self.board.apply_ticks, "rejected_overrides": self.board.rejected_overrides,
-                          "overrides_received": len(self.board.override_log)},
+                   board=({"apply_ticks": self.board.apply_ticks, "rejected_overrides": self.board.rejected_overrides,
+                           "overrides_received": len(self.board.override_log)} if self.board is not None else
+                          {"external": self.board_url, "monitor": self.monitor.stats() if self.monitor else None}),
                    vn100=_jsonable(self.vn.stats()),
                    failsafe_events=[e["message"] for e in d.events if e.get("kind") == "failsafe"])
         return met
@@ -238,6 +326,8 @@ class Sitl:
         """IMU frame written to the pty -> the override computed from it received by the board
         (and -> the board's output), over the mission's commands."""
         d = self.daemon
+        if self.board is None:
+            return self._latency_external()
         t_write = {i: t for i, t, _ in self.vn.write_log}
         frame_t: dict[int, float] = {}
         for i, k in self.vn.frame_keys:
@@ -288,6 +378,38 @@ class Sitl:
                 "parts": {"imu_frame_to_pwm_handed_to_driver": stat(cmd_part),
                           "driver_to_board_rx": stat(link_part)},
                 "unmatched_commands": unmatched, "load_avg_1min": load}
+
+    def _latency_external(self) -> dict:
+        """IMU frame written -> the first monitor report showing the command computed from it
+        (an external board: when it received the override is not known)."""
+        t_write = {i: t for i, t, _ in self.vn.write_log}
+        frame_t: dict[int, float] = {}
+        for i, k in self.vn.frame_keys:
+            if k is not None and k[0] == "t_ns" and i in t_write:
+                frame_t[int(round(k[1] / 1000))] = t_write[i]
+        outs: dict[tuple, list] = {}
+        for t_o, o in (list(self.monitor.log) if self.monitor else ()):
+            outs.setdefault(tuple(int(v) for v in o[:6]), []).append(t_o)
+        neutral = tuple(int(round(v)) for v in self.daemon.neutral)
+        lat, unmatched = [], 0
+        for t_cmd, t_sensor, key in self._cmd_log:
+            if key == neutral:
+                continue
+            tw = frame_t.get(int(round(t_sensor * 1e6)))
+            lo = outs.get(key)
+            if tw is None or not lo:
+                unmatched += 1
+                continue
+            k = bisect.bisect_left(lo, t_cmd)
+            if k < len(lo) and lo[k] - t_cmd < 0.5:
+                lat.append(lo[k] - tw)
+            else:
+                unmatched += 1
+        a = np.asarray(lat) * 1e3
+        st = None if not lat else {"median_ms": round(float(np.median(a)), 2),
+                                   "p99_ms": round(float(np.percentile(a, 99)), 2), "n": int(a.size)}
+        return {"imu_frame_to_board_output_seen_by_monitor": st, "unmatched_commands": unmatched,
+                "board": self.board_url, "monitor": self.monitor.stats() if self.monitor else None}
 
     def run(self) -> tuple[int, dict | None]:
         try:

@@ -139,6 +139,7 @@ class ArduSubBoard:
         self.apply_ticks = 0
         self.loop_ticks = 0
         self.late_ticks = 0
+        self.pass_log: deque = deque(maxlen=100000)       # when each main-loop pass ran
         self.errors = 0
         self._fn_cache = (None, None)
         self._reset_runtime()
@@ -357,6 +358,15 @@ class ArduSubBoard:
                 link.transport.up()
             return
         self.loop_ticks += 1
+        self.pass_log.append(now)
+        # the pass begins with the outputs (ArduSub's FAST_TASK motors_output): what the overrides
+        # read in earlier passes set; then what arrived is read (GCS update_receive), then sent
+        if self._apply_every_pass or now >= self._next_apply:
+            self._apply(now)
+            if not self._apply_every_pass:
+                self._next_apply += self.apply_period
+                if self._next_apply < now:
+                    self._next_apply = now + self.apply_period
         for link in self.links:
             try:
                 data = link.transport.read(now)
@@ -561,11 +571,6 @@ class ArduSubBoard:
         if now >= self._next_fs3:                  # Sub::three_hz_loop
             self._next_fs3 = now + 1.0 / 3.0
             self._gcs_failsafe(now)
-        if self._apply_every_pass or now >= self._next_apply:
-            self._apply(now)
-            self._next_apply += self.apply_period
-            if self._next_apply < now:
-                self._next_apply = now + self.apply_period
         if self._boot_banner_due is not None and now >= self._boot_banner_due:
             self._boot_banner_due = None
             for text in BOOT_BANNER:

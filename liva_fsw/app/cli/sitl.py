@@ -3,11 +3,16 @@
     liva-fsw sitl                                  # the 100 s tracking mission, real time
     liva-fsw sitl --duration 15 --compare          # ... beside the in-process `liva-fsw sim` run
     liva-fsw sitl --peers-only                     # only the simulated vehicle and its peers
+    liva-fsw sitl --board tcp:127.0.0.1:5760 --monitor tcp:127.0.0.1:5762   # a real ArduSub SITL
+    liva-fsw sitl --board /dev/ttyACM0 --board-baud 115200                  # a bench autopilot
 
 The simulated ArduSub board listens on UDP 127.0.0.1 and the simulated VN-100 serves a pty; both
 are printed at start-up.  The daemon drives the board with the real ``mavlink`` thruster driver
 (50 Hz RC override) and reads the pty with the real ``vn100`` driver; position comes from the
-in-process ``sim`` driver.  See docs/daemon.md "SITL".
+in-process ``sim`` driver.  ``--board URL`` puts an external board in the simulated one's place
+(its parameters restored when the flight ends); the plant then flies on that board's
+SERVO_OUTPUT_RAW, read on ``--monitor URL`` (a second link of the board) or on the driver's own
+link.  See docs/daemon.md "SITL".
 """
 from __future__ import annotations
 
@@ -19,7 +24,8 @@ from liva_fsw.core.constants import KINDS, SCENARIOS
 
 def register(sub) -> None:
     p = sub.add_parser("sitl", help="software in the loop: the daemon's real MAVLink and VN-100 drivers "
-                                    "against a simulated ArduSub board (UDP) and VN-100 (pty)")
+                                    "against a simulated ArduSub board (UDP) and VN-100 (pty), or --board: an "
+                                    "external board (ArduSub SITL, a bench autopilot)")
     p.add_argument("--duration", type=float, default=100.0, help="mission duration [s] (default 100)")
     p.add_argument("--controller", choices=KINDS, default="hybrid")
     p.add_argument("--scenario", choices=SCENARIOS, default="tracking")
@@ -33,6 +39,15 @@ def register(sub) -> None:
     p.add_argument("--latency", action="store_true", help="also print IMU frame -> PWM at the board latency")
     p.add_argument("--peers-only", action="store_true", help="run the simulated vehicle, board and VN-100 "
                                                              "without the daemon (for your own tools), until Ctrl-C")
+    p.add_argument("--board", metavar="URL", help="an external board instead of the simulated one: tcp:HOST:PORT "
+                                                  "(ArduSub SITL's SERIAL0: tcp:127.0.0.1:5760), udpin:/udpout:HOST:PORT "
+                                                  "or a serial device (a bench autopilot)")
+    p.add_argument("--board-baud", type=int, default=115200, help="baud rate of a serial --board / --monitor")
+    p.add_argument("--monitor", metavar="URL", help="a second link of the --board (SITL's SERIAL1: tcp:127.0.0.1:5762) "
+                                                    "whose SERVO_OUTPUT_RAW (asked at 400 Hz) feeds the plant; default: "
+                                                    "the driver's own link")
+    p.add_argument("--board-params-file", metavar="FILE", help="where the --board's original parameters are kept "
+                                                               "(default: the driver's, under $XDG_STATE_HOME)")
     p.add_argument("--json", action="store_true", help="print the results as JSON on stdout")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.set_defaults(func=run)
@@ -40,9 +55,14 @@ def register(sub) -> None:
 
 def _peers_only(args) -> int:
     import time
+    from liva_fsw.core.config import ConfigError
     from liva_fsw.sim.world import SimWorld
     from liva_fsw.app.sitl import Sitl
-    s = Sitl(controller=args.controller, scenario=args.scenario, seed=args.seed, duration_s=args.duration)
+    s = Sitl(controller=args.controller, scenario=args.scenario, seed=args.seed, duration_s=args.duration,
+             board_url=args.board, board_baud=args.board_baud, monitor_url=args.monitor)
+    if args.board and not args.monitor:
+        raise ConfigError(None, "--peers-only --board", args.board,
+                          "a --monitor link too (without the daemon there is no driver link to share)")
     try:
         s.start_peers()
         w = SimWorld(s.vehicle, seed=args.seed, scenario=args.scenario, clock="realtime",
@@ -69,10 +89,18 @@ def run(args) -> int:
 
     if not (0 < args.duration <= 86400):
         raise ConfigError(None, "--duration", args.duration, "a duration in (0, 86400] s")
+    if args.monitor and not args.board:
+        raise ConfigError(None, "--monitor", args.monitor, "only with --board (the simulated board feeds the plant itself)")
+    if args.board:
+        from liva_fsw.drivers.mavlink.budget import is_serial_url
+        if not (args.board.startswith(("tcp:", "tcpin:", "udp:", "udpin:", "udpout:")) or is_serial_url(args.board)):
+            raise ConfigError(None, "--board", args.board, "tcp:HOST:PORT, udpin:/udpout:HOST:PORT or a serial device")
     if args.peers_only:
         return _peers_only(args)
     s = Sitl(controller=args.controller, scenario=args.scenario, seed=args.seed, duration_s=args.duration,
-             log_path=args.log, telemetry=args.telemetry, quiet=args.quiet, config=args.config)
+             log_path=args.log, telemetry=args.telemetry, quiet=args.quiet, config=args.config,
+             board_url=args.board, board_baud=args.board_baud, monitor_url=args.monitor,
+             board_params_file=args.board_params_file)
     try:
         s.start_peers()
         s.make_daemon()
@@ -103,5 +131,9 @@ def run(args) -> int:
             print("sitl    " + "".join(f"{met['iae'][a]:10.4g}" for a in DOF_NAMES))
             print("sim     " + "".join(f"{ip['iae'][a]:10.4g}" for a in DOF_NAMES) + "   (in-process, ideal timing)")
         if lat is not None:
-            print("latency IMU frame -> override at the board: " + json.dumps(lat["imu_frame_to_board_rx"]))
+            if "imu_frame_to_board_rx" in lat:
+                print("latency IMU frame -> override at the board: " + json.dumps(lat["imu_frame_to_board_rx"]))
+            else:
+                print("latency IMU frame -> the board's output seen by the monitor: "
+                      + json.dumps(lat["imu_frame_to_board_output_seen_by_monitor"]))
     return code
