@@ -53,6 +53,7 @@ def test_huge_payloads_leave_lateness_and_rss_unchanged(sock_dir):
         assert proc.poll() is None
 
         def status():
+            time.sleep(0.01)                 # polled inside the daemon's status rate limit (100/s)
             ok, st = gs.request("status")
             assert ok, st
             return st

@@ -142,6 +142,8 @@ def run(args) -> int:
     from liva_fsw.app.daemon import Daemon, run_daemon
 
     cfg = build_config(args)
+    from liva_fsw.app.daemon.clock import check_clock
+    check_clock(cfg)                # a fast simulated clock with a real device: refused, before anything opens
     if args.check:
         return run_check(cfg, args)
     backend = None                  # the vehicle (liva_fsw.core.ports.Backend)

@@ -51,7 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from liva_fsw.app.daemon import commands, mission, snapshot
-from liva_fsw.app.daemon.clock import clock_for, new_event_loop, realtime_setup
+from liva_fsw.app.daemon.clock import check_clock, clock_for, new_event_loop, realtime_setup
 from liva_fsw.app.daemon.commands import CommandError, CommandIntake
 from liva_fsw.app.daemon.config import DaemonConfig
 from liva_fsw.app.daemon.failsafe import FailsafeMonitor, Snapshot, stronger
@@ -128,6 +128,7 @@ class Daemon:
         self.stats = LoopStats(self.period, record=record_timing)
         self.mission_duration = duration_s if duration_s is not None else cfg.mission.duration_s
         self.backend = backend if backend is not None else Backend()
+        check_clock(cfg)            # a fast simulated clock cannot drive a real device: refused here
         self.backend.setup(self.vehicle, mission_duration_s=self.mission_duration)
         self.clock = clock_for(self.backend, spin_s=cfg.spin_us * 1e-6)
         self.attitude = self.backend.make_driver("attitude", cfg.attitude.name, cfg.attitude.options)
