@@ -1,6 +1,8 @@
 """Bench instruments over a real pty, the simulated bench, and the sweep's safety paths (paper §2.5)."""
 
 import numpy as np
+
+from liva_fsw.core.constants import STANDARD_GRAVITY_M_S2
 import pytest
 
 from liva_fsw.calib import bench_instruments as bi
@@ -10,7 +12,8 @@ from liva_fsw.core.registry import load
 from liva_fsw.sim.thruster_bench import SimBench, SimBenchThrusterOutput, load_bench_spec
 from polling import wait_until  # noqa: E402
 
-FAST = {"sample_rate_hz": 400, "time_constant_s": 0.01, "garbage_rate": 0.0}
+FAST = {"sample_rate_hz": 400, "time_constant_s": 0.01, "dead_time_s": 0.0, "slew_limit_n_per_s": 1e6,
+        "garbage_rate": 0.0}
 
 
 # ----------------------------------------------------------------------------------------------

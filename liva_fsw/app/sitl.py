@@ -147,8 +147,10 @@ class Sitl:
                  vn_baud: int = 921600, config: str | None = None, stale_imu_s: float = 0.3,
                  live: bool = True, live_port: int | None = None,
                  board_url: str | None = None, board_baud: int = 115200, monitor_url: str | None = None,
-                 board_params_file: str | None = None):
+                 board_params_file: str | None = None,
+                 trajectory: str | None = None):
         self.controller, self.scenario, self.seed = controller, scenario, int(seed)
+        self.trajectory = trajectory            # None: the scenario's reference
         self.duration_s = float(duration_s)
         self.log_path = log_path
         self.telemetry = telemetry
@@ -214,7 +216,7 @@ class Sitl:
         sim = dataclasses.replace(cfg.sim, clock="realtime", scenario=self.scenario, seed=self.seed,
                                   auto_arm=True, exit_when_done=True)
         mission = dataclasses.replace(cfg.mission, duration_s=self.duration_s,
-                                      trajectory=load_scenario(self.scenario).reference)
+                                      trajectory=self.trajectory or load_scenario(self.scenario).reference)
         tel = dataclasses.replace(cfg.telemetry, enabled=bool(self.telemetry))
         # The IMU now travels through threads of this one process (simulated VN-100, pty, the
         # driver's reader): a stall of the whole process on a shared machine (measured up to

@@ -21,7 +21,7 @@ import json
 import sys
 
 from liva_fsw.app.cli.ranges import bounded
-from liva_fsw.core.constants import KINDS, SCENARIOS
+from liva_fsw.core.constants import KINDS, REFERENCES, SCENARIOS
 
 
 def register(sub) -> None:
@@ -32,6 +32,8 @@ def register(sub) -> None:
     p.add_argument("--controller", choices=KINDS, default="hybrid")
     p.add_argument("--scenario", choices=SCENARIOS, default="tracking")
     p.add_argument("--seed", type=bounded("--seed", 0, 2**32 - 1, integer=True), default=1)
+    p.add_argument("--trajectory", choices=REFERENCES, default=None,
+                   help="fly this reference (default: the scenario's; r1-pool / r2-pool fit the pool's camera range)")
     p.add_argument("--config", help="base daemon config (default: the shipped daemon_sim.toml); its drivers "
                                     "are replaced by the SITL's")
     p.add_argument("--log", help="flight log file (default: <log.dir>/<vehicle>-sitl-<time>.mcap)")
@@ -105,7 +107,8 @@ def run(args) -> int:
              log_path=args.log, telemetry=args.telemetry, quiet=args.quiet, config=args.config,
              live=not args.no_live, live_port=args.live_port,
              board_url=args.board, board_baud=args.board_baud, monitor_url=args.monitor,
-             board_params_file=args.board_params_file)
+             board_params_file=args.board_params_file,
+             trajectory=args.trajectory)
     try:
         s.start_peers()
         s.make_daemon()
