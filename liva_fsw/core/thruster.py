@@ -186,6 +186,11 @@ def parse_dynamics(sec, path) -> ThrusterDynamics:
             vals[key] = raw
             continue
         vals[key] = sec.number(key, lo=lo, hi=min(hi, 1e9))
+    # the step fit's provenance (``calib thrusters step`` writes them): checked, not used
+    if sec.has("fit_rms_n"):
+        sec.number("fit_rms_n", lo=0.0, hi=1e4)
+    if sec.has("steps_used"):
+        sec.integer("steps_used", lo=0, hi=100000)
     return ThrusterDynamics(vals["dead_time_s"], vals["spin_up_time_constant_s"], vals["spin_down_time_constant_s"],
                             vals["slew_limit_n_per_s"], sec.string("source", ""), sec.boolean("measured", False))
 
