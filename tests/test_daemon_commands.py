@@ -149,7 +149,7 @@ def test_good_commands_and_telemetry(link):
     ok, reply = gs.request("arm")
     assert ok and reply["mode"] == "armed"
     refused(gs, "arm", {}, "not allowed in state 'armed'")
-    refused(gs, "start", {"trajectory": "spiral"}, "one of r1, r2, hold, waypoints")
+    refused(gs, "start", {"trajectory": "spiral"}, "one of r1, r2, r1-pool, r2-pool, hold, waypoints")
     refused(gs, "start", {"duration_s": "ten"}, "finite number")
     refused(gs, "start", {"duration_s": -5}, "outside")
     refused(gs, "start", {"trajectory": "waypoints", "waypoints": [[1, 2, 3]]}, "waypoints[0]")

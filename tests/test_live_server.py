@@ -146,8 +146,8 @@ def test_client_subscribes_and_decodes_every_channel(tmp_path):
         while not d.health(d.clock.now())[0] and time.monotonic() < t_end:
             client.pump()
         assert d.health(d.clock.now())[0], d.health(d.clock.now())
-        d._submit("arm", {})
-        d._submit("start", {"trajectory": "hold", "duration_s": 30})
+        d.intake.submit("arm", b"{}", client="test").result(timeout=10)
+        d.intake.submit("start", b'{"trajectory": "hold", "duration_s": 30}', client="test").result(timeout=10)
         t_end = time.monotonic() + 90
         while time.monotonic() < t_end and not topics <= {k for k, v in client.messages.items() if v}:
             client.pump()

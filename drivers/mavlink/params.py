@@ -176,6 +176,9 @@ class ParamNameCache:
             log.warning("mavlink: cannot write the parameter-name cache %s: %s", self.path, exc)
 
 
+LIST_READ_MAX_S = 10.0      # longest parameter-list read worth doing at open() (else: probe by name)
+
+
 def board_param_names(link, cache: ParamNameCache) -> tuple[set[str] | None, str]:
     """The names of the board's parameters and where they came from: the cache (by the
     firmware's AUTOPILOT_VERSION; checked against the count the board reports), else one read
@@ -191,6 +194,17 @@ def board_param_names(link, cache: ParamNameCache) -> tuple[set[str] | None, str
                 return names, f"cached for firmware {key}"
             log.info("mavlink: the board reports %s parameters, the cache %d: reading the list again",
                      link.params.count, count)
+    # a slow serial line: the whole list (37 bytes a parameter at ArduPilot's 30 % share of the
+    # line) would take longer than probing the few optional parameters by name, and it holds the
+    # telemetry streams back while it flows (9600 baud: about a minute for ArduSub's 1363)
+    if link.bytes_per_s:
+        n = link.params.count
+        if n is None and link.params.get("SYSID_MYGCS", tries=2) is not None:
+            n = link.params.count
+        est_s = (n or 0) * 37 / (0.3 * link.bytes_per_s)
+        if est_s > LIST_READ_MAX_S:
+            return None, (f"the parameter list is not read: {n} parameters on a {link.baud}-baud line would take "
+                          f"about {est_s:.0f} s")
     names = link.params.read_names()
     if names is None:
         return None, "the parameter list could not be read completely"
