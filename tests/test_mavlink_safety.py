@@ -134,3 +134,20 @@ def test_sigkill_with_pilot_failsafe_board_returns_to_neutral(tmp_path):
         held = [t for t, o in board.output_log if o[:6] == (1650,) * 6]
         neutral = [t for t, o in board.output_log if o[:6] == (NEUTRAL,) * 6 and t > t_last]
         assert held and neutral and neutral[0] >= t_fs
+
+
+@pytest.mark.subprocess
+def test_sigkill_with_rc_receiver_holds_for_override_time_then_the_receiver(tmp_path):
+    # twin: SITL (no pilot-input failsafe) with an RC receiver giving 1500 on every channel, as
+    # ArduSub SITL's simulated receiver did when measured (issue 12): after the SIGKILL the last
+    # override holds for RC_OVERRIDE_TIME (3.0 s, ArduSub's default), then the receiver's value
+    with ArduSubBoard.udp(rc_receiver=lambda t: [NEUTRAL] * 16) as board:
+        assert board.param("RC_OVERRIDE_TIME") == pytest.approx(3.0)
+        t_last = run_and_kill(board, tmp_path, fs_pilot_input=0)
+        assert wait_until(lambda: np.all(board.outputs[:6] == NEUTRAL), 15)
+        log = list(board.output_log)
+        back = [t for t, o in log if t > t_last and o[:6] == (NEUTRAL,) * 6][0]
+        held = [t for t, o in log if t_last <= t < back and o[:6] != (1650,) * 6]
+        assert not held                            # 1650 until the receiver took over, nothing between
+        assert back - t_last >= 3.0                # on the board's own clock: not before RC_OVERRIDE_TIME
+        assert not any(text == "Lost manual control" for _, text in board.statustexts)
