@@ -195,6 +195,27 @@ def test_open_probes_only_parameters_the_board_has_and_reads_the_list_once(tmp_p
             assert board.param("FS_GCS_TIMEOUT") == 2.0
 
 
+def test_slow_serial_line_probes_by_name_and_reports_no_outage_at_open(tmp_path):
+    """Twin: the pty's UART rate (9600 baud: 960 bytes/s) and ArduSub's 1363 parameters.  Reading
+    the list would take minutes on this line and (in the old code) filled it for 58 s of a 61 s
+    open(), starving the streams so that the driver took two heartbeats without a stream message
+    for a reboot and reported an outage.  Now the list is not read on a line this slow (the
+    optional FS_GCS_TIMEOUT is probed by name and skipped), and open() reports no outage."""
+    with ArduSubBoard.pty(baud=9600) as board:
+        drv = MavlinkThrusters(opts(board, tmp_path, baud=9600, fs_pilot_input=0, link_timeout_s=1.0,
+                                    neutral_confirm_timeout_s=5.0))
+        drv.open()
+        try:
+            st = drv.stats()
+            assert st["param_names"].startswith("the parameter list was not read"), st["param_names"]
+            assert board.param_lists == []                 # never asked for the list
+            assert any(name == "FS_GCS_TIMEOUT" for _, name in board.param_reads)   # probed by name
+            assert board.param("SERVO1_FUNCTION") == 51 and drv.neutral_confirmed
+            assert drv.link_losses == 0 and st["board_reboots"] == 0, st
+        finally:
+            drv.close()
+
+
 def test_set_servo_on_motor_outputs_is_refused_at_open(tmp_path):
     """Twin: ArduSub's default SERVO1..6_FUNCTION (Motor1..6) refuse DO_SET_SERVO, and the
     disarmed Motor outputs sit at 1500 (which looked like a confirmed neutral)."""

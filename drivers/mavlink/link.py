@@ -344,7 +344,9 @@ class MavLink:
             self.last_hb_t = t
             if first:
                 self._service_streams(t)
-            elif self._streams_since is not None and self._streams_since_hb == 0:
+            elif self._streams_since is not None and self._streams_since_hb == 0 and not self.params.listing:
+                # (not while the board sends its parameter list: on a slow line the list may fill
+                # it and delay the streams past a heartbeat; that is not a reboot)
                 # heartbeats but no streams: the board forgot them (a reboot shorter than the link
                 # timeout, before any message with a boot time says so) or another GCS reset them;
                 # either way nothing reports the outputs any more

@@ -26,6 +26,11 @@ log = logging.getLogger("liva_fsw.drivers.mavlink")
 # timeout is the compiled-in FS_GCS_TIMEOUT_MS, 2.5 s): set when the board has them, else skipped.
 OPTIONAL_PARAMS = ("FS_GCS_TIMEOUT",)
 NO_INDEX = 65535                    # PARAM_VALUE.param_index of a reply to a read by name
+PARAM_VALUE_WIRE_BYTES = 37         # a MAVLink 2 PARAM_VALUE on the wire (zero-truncated payload)
+LIST_SHARE = 0.3                    # ArduPilot sends the list in at most 30 % of a line's bandwidth
+# longest parameter-list read worth doing at open() (it is done once per firmware, then cached);
+# a slower line (ArduSub's 1363 parameters at 9600 baud: about 3 min) probes by name instead
+PARAM_LIST_MAX_S = 30.0
 
 
 class ParamClient:
@@ -38,6 +43,7 @@ class ParamClient:
         self._by_index: dict[int, str] = {}                  # list replies: index -> name
         self.count: int | None = None                        # the board's parameter count
         self.list_reads = 0
+        self.listing = False          # a PARAM_REQUEST_LIST is being answered (the line carries the list)
         self._cv = threading.Condition()
         link.subscribe("PARAM_VALUE", self._on_param_value)
 
@@ -94,8 +100,22 @@ class ParamClient:
         ArduPilot streams the list at up to one PARAM_VALUE per main-loop pass, at most 30 %
         of the link's bandwidth: about 3.4 s for ArduSub's 1363 parameters over TCP/UDP, much
         longer on a slow serial line -- hence the cache (:class:`ParamNameCache`)."""
+        self.listing = True
+        try:
+            return self._read_names(timeout_s, rounds)
+        finally:
+            self.listing = False
+
+    def list_time_s(self) -> float | None:
+        """About how long the board takes to send its whole list on this link (None: count unknown)."""
+        if self.count is None:
+            return None
+        bw = LIST_SHARE * self.link.bytes_per_s if self.link.bytes_per_s else 400 * PARAM_VALUE_WIRE_BYTES
+        return self.count * PARAM_VALUE_WIRE_BYTES / bw
+
+    def _read_names(self, timeout_s: float | None, rounds: int) -> set[str] | None:
         link = self.link
-        per_msg = 37                                   # a MAVLink 2 PARAM_VALUE on the wire
+        per_msg = PARAM_VALUE_WIRE_BYTES
         idle_s = 2 * link.reply_timeout_s()
         with self._cv:
             self._by_index.clear()
@@ -112,7 +132,7 @@ class ParamClient:
                     return set(self._by_index.values())
                 missing = [i for i in range(count) if i not in self._by_index] if count is not None else []
             if timeout_s is None and count is not None:
-                bw = 0.3 * link.bytes_per_s if link.bytes_per_s else 400 * per_msg
+                bw = LIST_SHARE * link.bytes_per_s if link.bytes_per_s else 400 * per_msg
                 limit = 10.0 + 1.5 * count * per_msg / bw
             else:
                 limit = timeout_s if timeout_s is not None else 30.0
@@ -191,6 +211,12 @@ def board_param_names(link, cache: ParamNameCache) -> tuple[set[str] | None, str
                 return names, f"cached for firmware {key}"
             log.info("mavlink: the board reports %s parameters, the cache %d: reading the list again",
                      link.params.count, count)
+    if link.params.count is None:                    # learn the count (any reply carries it)
+        link.params.get("SYSID_MYGCS", tries=2)
+    est = link.params.list_time_s()
+    if est is not None and est > PARAM_LIST_MAX_S:
+        return None, (f"the parameter list was not read: {link.params.count} parameters would take about "
+                      f"{est:.0f} s at {link.baud} baud (more than {PARAM_LIST_MAX_S:g} s)")
     names = link.params.read_names()
     if names is None:
         return None, "the parameter list could not be read completely"

@@ -18,7 +18,8 @@ Figures (real time, this machine, with the load average beside them):
 
 * ``udp_latency``: ``command()`` -> the board's output changes (what the vehicle feels), median
   and p99 [ms], with the parts: command -> board receives the override, and override -> output
-  (the board's ~50 Hz passthrough; ArduSub 4.6 SITL measured ~9 ms median, up to ~30 ms).
+  (the board's next 400 Hz main-loop pass; ArduSub 4.6.0-dev SITL measured 3.4 ms median, p99
+  10.2 ms for overrides at 200 Hz).
 * ``command_call_us``: cost of one ``command()`` call on the control thread (median, p99).
 * ``pty_rates``: achieved PWM updates/s at several baud rates on the pty (rc-override and
   set-servo), beside the rate the driver computed from the baud rate and the message size.
