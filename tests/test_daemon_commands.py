@@ -14,6 +14,7 @@ from liva_fsw.app.daemon import Daemon, run_daemon
 from liva_fsw.app.daemon.config import load_daemon_config
 from liva_fsw.app.telemetry import GroundStation, parse_request
 from liva_fsw.sim.backend import SimBackend
+from liva_fsw.core.constants import TRAJECTORIES
 from polling import wait_until
 
 
@@ -149,7 +150,7 @@ def test_good_commands_and_telemetry(link):
     ok, reply = gs.request("arm")
     assert ok and reply["mode"] == "armed"
     refused(gs, "arm", {}, "not allowed in state 'armed'")
-    refused(gs, "start", {"trajectory": "spiral"}, "one of r1, r2, hold, waypoints")
+    refused(gs, "start", {"trajectory": "spiral"}, "one of " + ", ".join(TRAJECTORIES))
     refused(gs, "start", {"duration_s": "ten"}, "finite number")
     refused(gs, "start", {"duration_s": -5}, "outside")
     refused(gs, "start", {"trajectory": "waypoints", "waypoints": [[1, 2, 3]]}, "waypoints[0]")
