@@ -258,6 +258,11 @@ def test_sim_negative_duration_is_a_usage_error():
     (["calib", "pool-map", "grid", "--spacing-m", "-1", "--out", "x.toml"], "argument --spacing-m"),
     (["calib", "thrusters", "sweep", "--max-current-a", "0"], "argument --max-current-a"),
     (["gcs", "--timeout", "-1", "status"], "argument --timeout"),
+    (["calib", "thrusters", "step", "--hold-s", "-1"], "argument --hold-s"),
+    (["calib", "thrusters", "step", "--tare-samples", "0"], "argument --tare-samples"),
+    (["calib", "thrusters", "step", "--instrument-delay-s", "nan"], "argument --instrument-delay-s"),
+    (["run", "--sim", "--check", "--live-port", "70000"], "argument --live-port"),
+    (["sitl", "--live-port", "-1"], "argument --live-port"),
 ])
 def test_numeric_options_range_checked(argv, what, capsys):
     with pytest.raises(SystemExit) as ei:

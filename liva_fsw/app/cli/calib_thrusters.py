@@ -477,15 +477,15 @@ def register(sub) -> None:
     _common_bench(stp)
     stp.add_argument("--steps", help="FROM:TO pairs in us, comma separated (default: up/down from rest both ways, "
                                      "a full step, a step between running speeds)")
-    stp.add_argument("--pre-s", type=float, default=1.0, help="hold each step's start this long first (default 1 s)")
-    stp.add_argument("--hold-s", type=float, default=1.5, help="record this long after each step (default 1.5 s)")
-    stp.add_argument("--max-current-a", type=float, default=30.0, help="abort above this current (default 30 A)")
-    stp.add_argument("--silence-s", type=float, default=1.0, help="abort if the instruments are silent this long")
-    stp.add_argument("--tare-samples", type=int, default=40, help="tare at neutral first (samples)")
+    stp.add_argument("--pre-s", type=bounded("--pre-s", 0.0, 600.0), default=1.0, help="hold each step's start this long first (default 1 s)")
+    stp.add_argument("--hold-s", type=bounded("--hold-s", 0.0, 600.0, lo_open=True), default=1.5, help="record this long after each step (default 1.5 s)")
+    stp.add_argument("--max-current-a", type=bounded("--max-current-a", 0.0, 500.0, lo_open=True), default=30.0, help="abort above this current (default 30 A)")
+    stp.add_argument("--silence-s", type=bounded("--silence-s", 0.0, 600.0, lo_open=True), default=1.0, help="abort if the instruments are silent this long")
+    stp.add_argument("--tare-samples", type=bounded("--tare-samples", 1, 100000, integer=True), default=40, help="tare at neutral first (samples)")
     stp.add_argument("--no-tare", action="store_true")
     stp.add_argument("--time-base", choices=("sensor", "host"), default="sensor",
                      help="sample times: the microcontroller's stamps mapped to the host clock (default) or reception")
-    stp.add_argument("--instrument-delay-s", type=float, default=0.0,
+    stp.add_argument("--instrument-delay-s", type=bounded("--instrument-delay-s", 0.0, 1.0), default=0.0,
                      help="the load-cell amplifier's own delay, subtracted from the dead time (default 0)")
     stp.add_argument("--raw", default="step_raw.csv", help="every sample to this CSV (default step_raw.csv)")
     stp.add_argument("--refit", metavar="RAW_CSV", help="fit a raw CSV of an earlier run instead of stepping")

@@ -37,7 +37,7 @@ def register(sub) -> None:
     p.add_argument("--listen", action="append", help="zenoh listen endpoint (repeatable; overrides telemetry.listen)")
     p.add_argument("--no-telemetry", action="store_true", help="no zenoh session")
     p.add_argument("--no-live", action="store_true", help="no Foxglove live view (overrides live.enabled)")
-    p.add_argument("--live-port", type=int, metavar="PORT",
+    p.add_argument("--live-port", type=bounded("--live-port", 0, 65535, integer=True), metavar="PORT",
                    help="Foxglove WebSocket port (overrides live.port; 0: any free port)")
     p.add_argument("--vehicle-id", help="override daemon.vehicle_id")
     p.add_argument("--wait-for-gcs", action="store_true", help="--sim: do not arm/start by itself; wait for commands")

@@ -39,7 +39,7 @@ def register(sub) -> None:
     p.add_argument("--log", help="flight log file (default: <log.dir>/<vehicle>-sitl-<time>.mcap)")
     p.add_argument("--telemetry", action="store_true", help="zenoh telemetry on the config's listen endpoints")
     p.add_argument("--no-live", action="store_true", help="no Foxglove live view (default: served as [live] says)")
-    p.add_argument("--live-port", type=int, metavar="PORT", help="Foxglove WebSocket port (0: any free port)")
+    p.add_argument("--live-port", type=bounded("--live-port", 0, 65535, integer=True), metavar="PORT", help="Foxglove WebSocket port (0: any free port)")
     p.add_argument("--compare", action="store_true", help="also fly the same mission in-process (`liva-fsw sim`) "
                                                          "and print both")
     p.add_argument("--latency", action="store_true", help="also print IMU frame -> PWM at the board latency")
