@@ -24,6 +24,7 @@ BENCHMARKS: dict[str, str] = {
     "pose": "liva_fsw.app.bench.pose:bench_pose",
     "pose_loop": "liva_fsw.app.bench.pose:bench_pose_loop",
     "mavlink": "liva_fsw.app.bench.mavlink:bench",
+    "commands": "liva_fsw.app.bench.commands:bench",
     "sitl": "liva_fsw.app.sitl:bench",
 }
 
