@@ -68,6 +68,26 @@ def test_over_current_abort_still_fires(tmp_path, capsys):
     assert rc == 3 and "over-current" in capsys.readouterr().err
 
 
+@pytest.mark.e2e
+@pytest.mark.realtime
+def test_step_mode_full_reverse_with_the_default_current_limit(tmp_path, capsys):
+    """`calib thrusters step` (added after the sweep's fix) had its own 30 A default: a step to full
+    reverse on the shipped simulated thruster (34.2 A) ended "step ABORTED: over-current".  Its
+    default is now the sweep's: the thruster's rated current (40 A), else 30 A."""
+    lc = tmp_path / "lc.toml"
+    opts = ["--driver-opt", "sample_rate_hz=400"]
+    assert calib("loadcell", *opts, "--known-mass-kg", "2", "--samples", "60", "-o", str(lc)) == 0
+    capsys.readouterr()
+    code = calib("step", *opts, "--loadcell", str(lc), "--steps", "1500:1100,1100:1500", "--pre-s", "0.3",
+                 "--hold-s", "0.6", "--silence-s", "5", "--raw", str(tmp_path / "raw.csv"),
+                 "--calibration", str(tmp_path / "cal.toml"), "--quiet")
+    err = capsys.readouterr().err
+    assert "over-current limit 40 A (the thruster's rated current)" in err
+    assert code != 3 and "ABORTED" not in err, err[-800:]
+    rows = list(csv.DictReader((tmp_path / "raw.csv").read_text().splitlines()))
+    assert max(float(r["current_a"]) for r in rows) > 30.0       # it drew more than the old limit
+
+
 def test_rating_below_the_draw_refused(tmp_path):
     text = data_path("sim_bench_thruster.toml").read_text().replace("rated_current_a = 40.0", "rated_current_a = 30.0")
     (tmp_path / "b.toml").write_text(text)

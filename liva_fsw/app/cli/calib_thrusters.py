@@ -242,6 +242,12 @@ def cmd_step(args) -> int:
         output = bench = res = None
         try:
             output = _make_output(args)
+            if args.max_current_a is None:     # like the sweep: the thruster's own rating, else 30 A
+                cfg.max_current_a = float(getattr(output, "rated_current_a", None) or DEFAULT_MAX_CURRENT_A)
+            print(f"step: over-current limit {cfg.max_current_a:g} A"
+                  + ("" if args.max_current_a is not None else
+                     " (the thruster's rated current)" if getattr(output, "rated_current_a", None) else
+                     " (default; set --max-current-a to your ESC's rating)"), file=sys.stderr)
             output.open()
             bench = _open_bench(args, output)
             with open(raw_path, "w", newline="") as fh:
@@ -479,7 +485,8 @@ def register(sub) -> None:
                                      "a full step, a step between running speeds)")
     stp.add_argument("--pre-s", type=bounded("--pre-s", 0.0, 600.0), default=1.0, help="hold each step's start this long first (default 1 s)")
     stp.add_argument("--hold-s", type=bounded("--hold-s", 0.0, 600.0, lo_open=True), default=1.5, help="record this long after each step (default 1.5 s)")
-    stp.add_argument("--max-current-a", type=bounded("--max-current-a", 0.0, 500.0, lo_open=True), default=30.0, help="abort above this current (default 30 A)")
+    stp.add_argument("--max-current-a", type=bounded("--max-current-a", 0.0, 500.0, lo_open=True), default=None,
+                     help="abort above this current (default: the thruster's rated current when its driver knows it, else 30 A)")
     stp.add_argument("--silence-s", type=bounded("--silence-s", 0.0, 600.0, lo_open=True), default=1.0, help="abort if the instruments are silent this long")
     stp.add_argument("--tare-samples", type=bounded("--tare-samples", 1, 100000, integer=True), default=40, help="tare at neutral first (samples)")
     stp.add_argument("--no-tare", action="store_true")
