@@ -13,6 +13,7 @@ JSON ``serverInfo``/``advertise``/``subscribe`` text frames, binary ``0x01`` mes
 """
 from __future__ import annotations
 
+import asyncio
 import base64
 import dataclasses
 import json
@@ -146,8 +147,8 @@ def test_client_subscribes_and_decodes_every_channel(tmp_path):
         while not d.health(d.clock.now())[0] and time.monotonic() < t_end:
             client.pump()
         assert d.health(d.clock.now())[0], d.health(d.clock.now())
-        d._submit("arm", {})
-        d._submit("start", {"trajectory": "hold", "duration_s": 30})
+        for name, req in (("arm", {}), ("start", {"trajectory": "hold", "duration_s": 30})):
+            asyncio.run_coroutine_threadsafe(d.command(name, req), d._loop).result(timeout=10)
         t_end = time.monotonic() + 90
         while time.monotonic() < t_end and not topics <= {k for k, v in client.messages.items() if v}:
             client.pump()
