@@ -193,7 +193,8 @@ def flight_chatter(a: dict, meta: dict) -> dict | None:
     names = [f"T{i + 1}" for i in range(pwm.shape[1])]
     lo = np.broadcast_to(lo, (pwm.shape[1],)) if np.ndim(lo) == 0 or len(lo) == pwm.shape[1] else lo[:pwm.shape[1]]
     hi = np.broadcast_to(hi, (pwm.shape[1],)) if np.ndim(hi) == 0 or len(hi) == pwm.shape[1] else hi[:pwm.shape[1]]
-    c = M.pwm_chatter(a["t_mission"], pwm, lo, hi, names)
+    # the PWM is per control tick (typed log: t_control), the state decimated (t_mission)
+    c = M.pwm_chatter(a.get("t_control", a["t_mission"]), pwm, lo, hi, names)
     c["rails_from"] = rails
     return c
 
@@ -312,7 +313,7 @@ def cmd_plot(args) -> int:
     if ch is not None:
         from liva_fsw.app.engine import pwm_rails
         from liva_fsw.core.vehicle import load_vehicle
-        files.append(plots.plot_pwm_chatter(t, a["pwm_us"], list(ch["tv_us_per_s"]), ch, out / "pwm_chatter.png",
+        files.append(plots.plot_pwm_chatter(tc, a["pwm_us"], list(ch["tv_us_per_s"]), ch, out / "pwm_chatter.png",
                                             f"PWM per thruster ({ctrl})", rails=pwm_rails(load_vehicle())))
     for f in files:
         print(f)
