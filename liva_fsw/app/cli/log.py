@@ -193,7 +193,8 @@ def flight_chatter(a: dict, meta: dict) -> dict | None:
     names = [f"T{i + 1}" for i in range(pwm.shape[1])]
     lo = np.broadcast_to(lo, (pwm.shape[1],)) if np.ndim(lo) == 0 or len(lo) == pwm.shape[1] else lo[:pwm.shape[1]]
     hi = np.broadcast_to(hi, (pwm.shape[1],)) if np.ndim(hi) == 0 or len(hi) == pwm.shape[1] else hi[:pwm.shape[1]]
-    c = M.pwm_chatter(a.get("t_control", a["t_mission"]), pwm, lo, hi, names)   # PWM at the control rate
+    # the PWM is per control tick (typed log: t_control), the state decimated (t_mission)
+    c = M.pwm_chatter(a.get("t_control", a["t_mission"]), pwm, lo, hi, names)
     c["rails_from"] = rails
     return c
 
