@@ -151,6 +151,7 @@ class RunResult:
     log: dict                   # field -> (n, 6) array
     metrics: dict
     wall_s: float
+    cpu_s: float = float("nan")  # CPU time of this thread in the compiled loop (wall_s less what others took)
 
 
 def simulate(scenario: str | Scenario = "tracking", controller: str = "hybrid", *,
@@ -183,7 +184,7 @@ def simulate(scenario: str | Scenario = "tracking", controller: str = "hybrid", 
     chunk = max(1, int(round(chunk_s / rl.dt)))
     known = sorted(rl.known_faults)
     cap_known = np.ones(6)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     while k < rl.n and status == 0:
         t_now = k * rl.dt
         for (tf, i, c) in known:
@@ -200,7 +201,7 @@ def simulate(scenario: str | Scenario = "tracking", controller: str = "hybrid", 
         if progress and (k % (10 * chunk) == 0 or k >= rl.n or status):
             print(f"  {sc.name}/{controller}: {k * rl.dt:6.1f} / {rl.n * rl.dt:.0f} s simulated",
                   file=sys.stderr, flush=True)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.thread_time() - c0
     al.set_capacity(np.ones(6))
     logd = {f: np.ascontiguousarray(log[:k, i]) for i, f in enumerate(LOG_FIELDS)}
     logd["nu_c_b"] = current_in_body(logd["eta"], rl.current_ned[:k])     # L_NU_C_B
@@ -208,4 +209,4 @@ def simulate(scenario: str | Scenario = "tracking", controller: str = "hybrid", 
     st = {0: "ok", 1: "non-finite", 2: "diverged"}[int(status)]
     met = M.paper_metrics(t, logd["eta"], logd["ref"], logd["u_thruster"]) if k > 1 else {}
     return RunResult(sc.name, controller, seed if seed is not None else sc.seed, rl.dt, k, st,
-                     t, logd, met, wall)
+                     t, logd, met, wall, cpu)

@@ -35,26 +35,43 @@ def bench_daemon_tick(args) -> dict:
     d = Daemon(cfg, backend=SimBackend(cfg), log_path=tmp / "t.mcap", record_timing=True, quiet=True)
     code = run_daemon(d)
     a = np.array(d.stats.all_cmp) * 1e6
+    c = np.array(d.stats.all_cpu) * 1e6
+
+    def q(x):
+        return {"median": round(float(np.median(x)), 1), "p90": round(float(np.percentile(x, 90)), 1),
+                "p99": round(float(np.percentile(x, 99)), 1), "max": round(float(x.max()), 1),
+                "over_100us_pct": round(100 * float(np.mean(x > 100.0)), 2)} if x.size else {}
     return {"exit_code": code, "ticks": int(a.size), "log": True, "telemetry": True, "clock": "fast",
-            "tick_us": {"median": round(float(np.median(a)), 1), "p99": round(float(np.percentile(a, 99)), 1)},
+            "what": "the loop's whole pass per tick: tick, log record, telemetry hand-off, commands",
+            "tick_us": q(a), "tick_cpu_us": q(c),
+            "note": "tick_us is wall time (perf_counter); tick_cpu_us the loop thread's own CPU time over the "
+                    "same pass (thread_time): the difference is what the machine's other threads and jobs took",
             "load_avg_1min_before": l0, "machine": _machine()}
 
 
 def bench_sim(args) -> dict:
-    """Wall time of one 100 s scenario at 1 kHz (plant + observer + controller + allocation)."""
+    """One 100 s scenario at 1 kHz (plant + estimator + observer + controller + allocation), run
+    3 times (once with --quick): the compiled loop's wall time and its CPU time (the thread's own
+    time: on a shared machine the wall time also holds what the other jobs took of the core, the
+    CPU time is what a step costs).  Goal of issue 13: <= 8 us per step."""
     from liva_fsw.sim.runner import simulate
     dur = 20.0 if args.quick else 100.0
     simulate("tracking", "hybrid", duration_s=1.0)          # load the compiled kernels
-    out = {}
+    out = {"load_avg_1min_before": round(os.getloadavg()[0], 2)}
     for sc in SCENARIOS:
-        walls = []
+        walls, cpus = [], []
         for _ in range(1 if args.quick else 3):
             r = simulate(sc, "hybrid", duration_s=dur)
             walls.append(r.wall_s)
-        w = float(np.median(walls))
-        out[sc] = {"simulated_s": dur, "rate_hz": 1000, "wall_s_median": round(w, 3),
+            cpus.append(r.cpu_s)
+        w, c = float(np.median(walls)), float(np.median(cpus))
+        steps = dur * 1000
+        out[sc] = {"simulated_s": dur, "rate_hz": 1000, "controller": "hybrid", "wall_s_median": round(w, 3),
                    "wall_s_all": [round(x, 3) for x in walls], "x_real_time": round(dur / w, 1),
-                   "us_per_step": round(w / (dur * 1000) * 1e6, 2)}
+                   "us_per_step": round(w / steps * 1e6, 2),
+                   "cpu_us_per_step": round(c / steps * 1e6, 2),
+                   "cpu_us_per_step_all": [round(x / steps * 1e6, 2) for x in cpus],
+                   "cpu_share_of_wall": round(c / w, 2) if w > 0 else None}
     out["machine"] = _machine()
     return out
 

@@ -18,7 +18,9 @@ back:
   - ``lateness_us``: tick start - its absolute deadline (p50, p99, max), and ``lateness_p99_ratio_to_cyclictest``;
   - ``tick_us``: the whole pass of one tick -- sample intake, estimate, control, allocation, PWM,
     output and applied command, failsafes, log record and telemetry hand-off (p50, p99);
-    the simulated world's physics, caught up before each tick, is reported apart;
+    the simulated world's physics, caught up before each tick, is reported apart; ``tick_cpu_us``
+    the loop thread's own CPU time over the same pass (the rest of ``tick_us`` is what other
+    threads and jobs took of the core meanwhile);
   - ``skipped_pct``: deadlines skipped (missed, never burst through) out of all deadlines;
   - period error between consecutive ticks that ran; overruns (a pass longer than the period);
   - CPU of the loop thread and of the process.
@@ -194,6 +196,7 @@ def daemon_run(rate_hz: float, duration_s: float, tmp: Path, priority: int, cpus
     err = np.abs(np.array(d.stats.all_err)) * 1e6
     late = np.array(d.stats.all_late) * 1e6
     work = np.array(d.stats.all_cmp) * 1e6
+    work_cpu = np.array(d.stats.all_cpu) * 1e6
     deadlines = d.stats.ticks + d.stats.skipped
     return {
         "rate_hz": rate_hz, "esc_rate_hz": cfg.esc_rate_hz, "exit_code": code, "wall_s": round(wall, 2),
@@ -204,6 +207,7 @@ def daemon_run(rate_hz: float, duration_s: float, tmp: Path, priority: int, cpus
         "lateness_us": {"median": _q(late, 50), "p99": _q(late, 99),
                         "max": round(float(late.max()), 1) if len(late) else None},
         "tick_us": {"median": _q(work, 50), "p99": _q(work, 99)},
+        "tick_cpu_us": {"median": _q(work_cpu, 50), "p99": _q(work_cpu, 99)},
         "period_error_us": {"median": _q(err, 50), "p99": _q(err, 99),
                             "max": round(float(err.max()), 1) if len(err) else None},
         "overruns": d.stats.overruns,

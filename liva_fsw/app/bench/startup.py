@@ -4,7 +4,9 @@ Each command runs ``--repeat`` times (5; 3 with ``--quick``) as a fresh ``python
 process; the figure is the median wall time to exit.  ``python -X importtime`` of the same command
 gives the import time of its heavy libraries (numba, zenoh, mcap, matplotlib, OpenCV, scipy), so a
 command that imports one it does not need shows up.  ``log metrics`` reads a short flight log
-written by a 2 s ``run --sim`` made first.
+written by a 2 s ``run --sim`` made first.  ``gcs status`` runs with nobody answering and a
+0.2 s reply timeout: its wall time is start-up, zenoh's session opening (peer mode waits
+``scouting/delay``, 0.5 s by default, before it returns the session) and the 0.2 s.
 """
 from __future__ import annotations
 
@@ -54,6 +56,7 @@ def bench(args) -> dict:
     cmds = {
         "--help": ["--help"],
         "gcs --help": ["gcs", "--help"],
+        "gcs status (no daemon, --timeout 0.2)": ["gcs", "--timeout", "0.2", "status"],
         "log --help": ["log", "--help"],
         "log metrics": ["log", "metrics", str(log)],
         "sim --duration 0.01": ["sim", "--scenario", "tracking", "--controller", "hybrid", "--duration", "0.01",

@@ -630,6 +630,7 @@ class Daemon:
             p0 = time.perf_counter()
             self.backend.catch_up(now)
             self.physics_s += time.perf_counter() - p0
+        cpu0 = time.thread_time() if self.stats.record else 0.0     # benchmarks: the pass's own CPU
         c0 = time.perf_counter()
         dt = now - st.last
         st.last = now
@@ -649,7 +650,8 @@ class Daemon:
         # the loop's statistics take the whole pass (tick, log and telemetry hand-off, calls):
         # what a tick costs the loop; the log records the tick itself (compute)
         if prev_start is not None:
-            self.stats.add((now - prev_start) - period * (1 + missed), time.perf_counter() - c0, max(0.0, late))
+            self.stats.add((now - prev_start) - period * (1 + missed), time.perf_counter() - c0, max(0.0, late),
+                           (time.thread_time() - cpu0) if self.stats.record else None)
 
     def _after_tick(self, now: float, dt: float, compute: float, late: float) -> None:
         """What follows a tick: the log record, the watchdog and status, telemetry, auto steps."""

@@ -23,12 +23,13 @@ class LoopStats:
     all_err: list = field(default_factory=list)
     all_cmp: list = field(default_factory=list)
     all_late: list = field(default_factory=list)
+    all_cpu: list = field(default_factory=list)      # the pass's CPU time on the loop thread (record only)
 
     def __post_init__(self):
         self._err = np.zeros(self.keep)
         self._cmp = np.zeros(self.keep)
 
-    def add(self, period_err: float, compute: float, late: float) -> None:
+    def add(self, period_err: float, compute: float, late: float, cpu: float | None = None) -> None:
         i = self.ticks % self.keep
         self._err[i] = period_err
         self._cmp[i] = compute
@@ -43,6 +44,8 @@ class LoopStats:
             self.all_err.append(period_err)
             self.all_cmp.append(compute)
             self.all_late.append(late)
+            if cpu is not None:
+                self.all_cpu.append(cpu)
 
     _cache: tuple = (-math.inf, None)
 
