@@ -1,7 +1,8 @@
 """Benchmark "startup": how long ``liva-fsw`` commands take to start, and what they import.
 
 Each command runs ``--repeat`` times (5; 3 with ``--quick``) as a fresh ``python -m liva_fsw``
-process; the figure is the median wall time to exit.  ``python -X importtime`` of the same command
+process; the figures are the median wall time to exit and the median CPU time (user + system)
+of the process: on a shared machine the wall time also holds the waits for a core.  ``python -X importtime`` of the same command
 gives the import time of its heavy libraries (numba, zenoh, mcap, matplotlib, OpenCV, scipy), so a
 command that imports one it does not need shows up.  ``log metrics`` reads a short flight log
 written by a 2 s ``run --sim`` made first.  ``gcs status`` runs with nobody answering and a
@@ -11,6 +12,7 @@ written by a 2 s ``run --sim`` made first.  ``gcs status`` runs with nobody answ
 from __future__ import annotations
 
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -38,13 +40,17 @@ def _imports(cmd: list[str]) -> dict:
     return total
 
 
-def _wall(cmd: list[str], n: int) -> list[float]:
-    out = []
+def _wall(cmd: list[str], n: int) -> tuple[list[float], list[float]]:
+    """Wall time and CPU time (user + system, from the child's rusage) of ``n`` runs."""
+    walls, cpus = [], []
     for _ in range(n):
+        r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-m", "liva_fsw", *cmd], capture_output=True)
-        out.append(time.perf_counter() - t0)
-    return out
+        walls.append(time.perf_counter() - t0)
+        r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpus.append((r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime))
+    return walls, cpus
 
 
 def bench(args) -> dict:
@@ -68,8 +74,9 @@ def bench(args) -> dict:
         if name == "log metrics" and not log.exists():
             out[name] = {"skipped": "the 2 s run --sim wrote no log"}
             continue
-        w = _wall(cmd, n)
+        w, c = _wall(cmd, n)
         out[name] = {"wall_s_median": round(float(np.median(w)), 3), "wall_s_all": [round(x, 3) for x in w],
+                     "cpu_s_median": round(float(np.median(c)), 3),
                      "heavy_imports_ms": _imports(cmd)}
     out["load_avg_1min_after"] = round(os.getloadavg()[0], 2)
     return out
