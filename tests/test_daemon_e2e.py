@@ -143,7 +143,7 @@ def test_end_to_end_flight_matches_sim(tmp):
     r = liva("log", "plot", str(log), "--out", str(tmp / "plots"))
     assert r.returncode == 0, r.stderr
     pngs = sorted(Path(x).name for x in r.stdout.split())
-    assert pngs == ["axes.png", "control_inputs.png", "scene_flown_path.png", "scene_pool.png",
+    assert pngs == ["axes.png", "control_inputs.png", "pwm_chatter.png", "scene_flown_path.png", "scene_pool.png",
                     "scene_reference_path.png", "scene_tf.png", "tracking_errors.png", "trajectory_3d.png"]
     assert all((tmp / "plots" / n).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for n in pngs)
 

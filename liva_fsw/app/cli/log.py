@@ -175,7 +175,7 @@ def flight_metrics(path) -> dict:
 
 def flight_chatter(a: dict, meta: dict) -> dict | None:
     """The PWM chatter figure of a flight (``liva_fsw.core.metrics.pwm_chatter``) from the log's
-    per-tick PWM and mission times.  The rails are the log's ``pwm_rails_us`` metadata when the
+    per-tick PWM and its times (``t_control``: the control rate in a typed log, whose state is decimated).  The rails are the log's ``pwm_rails_us`` metadata when the
     daemon wrote them, else the shipped vehicle's (the calibration's PWM for the allocator's
     thrust limits, as ``liva-fsw sim`` reports)."""
     from liva_fsw.core import metrics as M
@@ -193,7 +193,7 @@ def flight_chatter(a: dict, meta: dict) -> dict | None:
     names = [f"T{i + 1}" for i in range(pwm.shape[1])]
     lo = np.broadcast_to(lo, (pwm.shape[1],)) if np.ndim(lo) == 0 or len(lo) == pwm.shape[1] else lo[:pwm.shape[1]]
     hi = np.broadcast_to(hi, (pwm.shape[1],)) if np.ndim(hi) == 0 or len(hi) == pwm.shape[1] else hi[:pwm.shape[1]]
-    c = M.pwm_chatter(a["t_mission"], pwm, lo, hi, names)
+    c = M.pwm_chatter(a["t_control"], pwm, lo, hi, names)       # PWM at the control rate, with its times
     c["rails_from"] = rails
     return c
 
@@ -312,7 +312,7 @@ def cmd_plot(args) -> int:
     if ch is not None:
         from liva_fsw.app.engine import pwm_rails
         from liva_fsw.core.vehicle import load_vehicle
-        files.append(plots.plot_pwm_chatter(t, a["pwm_us"], list(ch["tv_us_per_s"]), ch, out / "pwm_chatter.png",
+        files.append(plots.plot_pwm_chatter(tc, a["pwm_us"], list(ch["tv_us_per_s"]), ch, out / "pwm_chatter.png",
                                             f"PWM per thruster ({ctrl})", rails=pwm_rails(load_vehicle())))
     for f in files:
         print(f)
