@@ -146,8 +146,10 @@ def test_client_subscribes_and_decodes_every_channel(tmp_path):
         while not d.health(d.clock.now())[0] and time.monotonic() < t_end:
             client.pump()
         assert d.health(d.clock.now())[0], d.health(d.clock.now())
-        d._submit("arm", {})
-        d._submit("start", {"trajectory": "hold", "duration_s": 30})
+        for name, req in (("arm", {}), ("start", {"trajectory": "hold", "duration_s": 30})):
+            # the in-process way (Daemon.command's): run between two ticks on the control thread
+            fut = d.between_ticks(lambda n=name, r=req: d._run_command(n, r, validated=False))
+            assert fut is not None and fut.result(timeout=60)
         t_end = time.monotonic() + 90
         while time.monotonic() < t_end and not topics <= {k for k, v in client.messages.items() if v}:
             client.pump()
