@@ -40,7 +40,13 @@ def flight(tmp_path_factory, request):
                         "--quiet", "--compare", "--latency", "--log", str(log)],
                        capture_output=True, text=True, timeout=240, env=env, cwd=str(d))
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-4000:]
-    return json.loads(p.stdout), p.stderr
+    f = _Flight((json.loads(p.stdout), p.stderr))
+    f.log = log
+    return f
+
+
+class _Flight(tuple):
+    """(the JSON summary, stderr), and ``.log``: the flight log the SITL wrote."""
 
 
 @pytest.mark.subprocess
@@ -158,3 +164,23 @@ def test_sitl_against_an_external_board(tmp_path, monitor):
         assert board.param("SERVO1_FUNCTION") == 33            # restored (restore_on_close)
         assert out["latency"]["imu_frame_to_board_output_seen_by_monitor"]["n"] > 0
         assert all(0 < m["iae"][a] < 1.0 for a in ("x", "y", "z")), m["iae"]
+
+
+@pytest.mark.subprocess
+def test_sitl_log_has_the_daemons_channels_and_schemas(flight):
+    """A SITL flight looks like a real one in Foxglove: its log has the daemon's channels with the
+    same schemas (issue 14: the same view for simulations), and the mission's metrics."""
+    from liva_fsw.app.log.reader import read_flight
+    fl = read_flight(flight.log, scene=True)
+    assert not fl.truncated and fl.format == "liva-typed-1"
+    want = {"/liva/control": "liva_msgs/msg/ControlTick", "/liva/state": "liva_msgs/msg/VehicleState",
+            "/liva/timing": "liva_msgs/msg/LoopTiming", "/liva/metrics": "liva_msgs/msg/FlightMetrics",
+            "/liva/events": "foxglove.Log", "/tf": "foxglove.FrameTransforms",
+            "/liva/scene/pool": "foxglove.SceneUpdate", "/liva/scene/reference_path": "foxglove.SceneUpdate",
+            "/liva/scene/flown_path": "foxglove.SceneUpdate"}
+    got = {t: c["schema"] for t, c in fl.channels.items()}
+    assert {t: got.get(t) for t in want} == want
+    # every tick of the loop is on /liva/control (whether the mission completed is the test above's)
+    assert fl.channels["/liva/control"]["messages"] > 1000 and len(fl.control) == fl.channels["/liva/control"]["messages"]
+    assert len(fl.metrics) > 0 and len(fl.state) > 0
+
