@@ -13,7 +13,6 @@ JSON ``serverInfo``/``advertise``/``subscribe`` text frames, binary ``0x01`` mes
 """
 from __future__ import annotations
 
-import asyncio
 import base64
 import dataclasses
 import json
@@ -148,7 +147,9 @@ def test_client_subscribes_and_decodes_every_channel(tmp_path):
             client.pump()
         assert d.health(d.clock.now())[0], d.health(d.clock.now())
         for name, req in (("arm", {}), ("start", {"trajectory": "hold", "duration_s": 30})):
-            asyncio.run_coroutine_threadsafe(d.command(name, req), d._loop).result(timeout=10)
+            # the in-process way (Daemon.command's): run between two ticks on the control thread
+            fut = d.between_ticks(lambda n=name, r=req: d._run_command(n, r, validated=False))
+            assert fut is not None and fut.result(timeout=60)
         t_end = time.monotonic() + 90
         while time.monotonic() < t_end and not topics <= {k for k, v in client.messages.items() if v}:
             client.pump()
