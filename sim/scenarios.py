@@ -50,7 +50,24 @@ class Scenario:
     initial_error: np.ndarray   # (6,) m, rad
     uncertainty: float
     esc_rate_hz: float = 0.0            # 0: every control tick reaches the thrusters
-    actuation_latency_s: float = 0.0    # command on the wire -> thrust
+    actuation_latency_s: float = 0.0    # command on the wire -> the board's output (median with p99)
+    # [actuation] latency_p99_s: with it, each command's latency is drawn log-normal with the
+    # median latency_s and this 99th percentile (the board's measured spread); 0: fixed latency
+    actuation_latency_p99_s: float = 0.0
+    # [actuation] thruster_dynamics: the plant's thrusters follow the calibration file's dynamics
+    # (dead time, spin-up/-down, slew limit; liva_fsw.sim.plant); false: thrust follows PWM at once
+    thruster_dynamics: bool = False
+    # [sensors]: the estimator's samples at the sensors' rates, latencies and stamps (as the
+    # daemon gets them from its drivers); the defaults are the paper's ideal 1 kHz, no latency
+    imu_rate_hz: float = 0.0            # 0: the control rate
+    imu_latency_s: float = 0.0
+    imu_stamp: str = "capture"          # "capture": stamped when measured; "reception": when received
+    camera_rate_hz: float = 0.0
+    camera_latency_s: float = 0.0
+    camera_stamp: str = "capture"
+    # the shipped gains set that flies this scenario (liva_fsw/data/gains/<gains>/); "": the
+    # scenario's own name if it has one, else tracking (liva_fsw.core.controllers.gains_scenario)
+    gains: str = ""
     disturbances: tuple[Disturbance, ...] = ()
     faults: tuple[ThrusterFault, ...] = ()
     path: str = ""
@@ -95,8 +112,26 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     act = doc.sub("actuation", {})
     rate = doc.number("rate_hz", lo=1, hi=1e5)
     esc = act.number("esc_rate_hz", rate, lo=1, hi=rate)
+    lat = act.number("latency_s", 0.0, lo=0.0, hi=1.0)
+    p99 = act.number("latency_p99_s", 0.0, lo=0.0, hi=1.0)
+    if p99 and p99 < lat:
+        raise ConfigError(p, "actuation.latency_p99_s", p99, f">= latency_s = {lat:g} (or 0: a fixed latency)")
+    sen = doc.sub("sensors", {})
+    stamps = ("capture", "reception")
+    sensors = dict(
+        imu_rate_hz=sen.number("imu_rate_hz", rate, lo=1, hi=rate),
+        imu_latency_s=sen.number("imu_latency_s", 0.0, lo=0.0, hi=0.5),
+        imu_stamp=sen.string("imu_stamp", "capture", choices=stamps),
+        camera_rate_hz=sen.number("camera_rate_hz", rate, lo=1, hi=rate),
+        camera_latency_s=sen.number("camera_latency_s", 0.0, lo=0.0, hi=0.5),
+        camera_stamp=sen.string("camera_stamp", "capture", choices=stamps))
+    gains = doc.string("gains", "")
+    if gains and not data_path("gains", gains).is_dir():
+        known = sorted(q.name for q in data_path("gains").iterdir() if q.is_dir())
+        raise ConfigError(p, "gains", gains, "a shipped gains set: one of " + ", ".join(known))
     sc = Scenario(
-        esc_rate_hz=esc, actuation_latency_s=act.number("latency_s", 0.0, lo=0.0, hi=1.0),
+        esc_rate_hz=esc, actuation_latency_s=lat, actuation_latency_p99_s=p99,
+        thruster_dynamics=act.boolean("thruster_dynamics", False), gains=gains, **sensors,
         name=doc.string("name"), description=doc.string("description", ""),
         reference=doc.string("reference", choices=REFERENCES),
         duration_s=doc.number("duration_s", lo=0, lo_open=True, hi=1e5),
@@ -115,6 +150,13 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         disturbances=tuple(dists), faults=tuple(faults), path=str(p), paper_ac_sign=paper_ac)
     doc.finish()
     return sc
+
+
+def scenario_gains(sc: Scenario) -> str:
+    """The shipped gains set (``liva_fsw/data/gains/<set>/``) that flies a scenario: its file's
+    ``gains`` key, else its own name for the paper's scenarios, else ``tracking``."""
+    from liva_fsw.core.controllers import gains_scenario
+    return sc.gains or gains_scenario(sc.name)
 
 
 def _bounded_gauss_markov(rng, n, dt, mean, spread, tau):
@@ -157,6 +199,22 @@ class Realisation:
     speed: np.ndarray | None = None
     alpha_c: np.ndarray | None = None
     beta_c: np.ndarray | None = None
+    # per ESC slot j (the command sent at step j * esc_every), its latency to the board's output, s
+    slot_latency_s: np.ndarray | None = None
+
+
+def slot_latencies(sc: Scenario, n: int, seed: int) -> np.ndarray:
+    """The latency of every command on the wire (one per ESC slot of an n-step run): the fixed
+    ``latency_s``, or with ``latency_p99_s`` a log-normal draw with that median and 99th
+    percentile (sigma = ln(p99 / median) / 2.326), from its own generator so the current, the
+    noise and the model draw of a seed stay what they were."""
+    esc_every = max(1, int(round(sc.rate_hz / sc.esc_rate_hz)))
+    n_slots = n // esc_every + 2
+    med, p99 = sc.actuation_latency_s, sc.actuation_latency_p99_s
+    if not p99 or med <= 0:
+        return np.full(n_slots, med)
+    sigma = np.log(p99 / med) / 2.3263478740408408
+    return med * np.exp(sigma * np.random.default_rng([int(seed), 0xAC7]).standard_normal(n_slots))
 
 
 def realise(sc: Scenario, nominal: RigidBodyParams, thruster_names, r0: np.ndarray,
@@ -211,4 +269,4 @@ def realise(sc: Scenario, nominal: RigidBodyParams, thruster_names, r0: np.ndarr
         if fl.known_to_allocator:
             known.append((fl.t_start_s, i, fl.capacity))
     return Realisation(n, dt, cur, noise, params, np.asarray(r0, float) + sc.initial_error, fext,
-                       fault_t, fault_cap, known, V, a, b)
+                       fault_t, fault_cap, known, V, a, b, slot_latencies(sc, n, seed))

@@ -40,7 +40,11 @@ class SimWorld:
         self.rl = realise(self.scenario, vehicle.params, vehicle.thruster_names, r0, seed=seed,
                           duration_s=mission_duration_s)
         self.vehicle = vehicle
-        self.plant = Plant(vehicle, params=self.rl.plant_params, eta0=self.rl.eta0)
+        # the thrusters follow the calibration file's dynamics when the scenario says so
+        # ([actuation] thruster_dynamics, e.g. vehicle-tracking); the daemon's drivers bring
+        # their own rates and latencies, so of the scenario's [actuation]/[sensors] only this acts
+        self.plant = Plant(vehicle, params=self.rl.plant_params, eta0=self.rl.eta0,
+                           dynamics=True if self.scenario.thruster_dynamics else None, dt=float(physics_dt))
         self.physics_dt = float(physics_dt)
         self.clock_kind = clock
         self.t = 0.0                      # simulated time of the plant state [s]

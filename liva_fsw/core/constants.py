@@ -45,5 +45,11 @@ TRAJECTORIES = REFERENCES + ("hold", "waypoints")
 #: scenario file flies the ``tracking`` gains, :func:`liva_fsw.core.controllers.gains_scenario`).
 SCENARIOS = ("tracking", "worst-case")
 
+#: The same two flown through the vehicle's realistic path (thruster dynamics, the board's rate and
+#: latency, the sensors' rates, latencies and stamps): ``liva_fsw/data/scenarios/<name>.toml``,
+#: their gains set named in the file (``gains = ...``).  ``liva-fsw sim --scenario all`` flies these
+#: after the paper's; ``--scenario paper`` / ``vehicle`` one pair.
+VEHICLE_SCENARIOS = ("vehicle-tracking", "vehicle-worst-case")
+
 __all__ = ["STANDARD_GRAVITY_M_S2", "FRESH_WATER_DENSITY_KG_M3", "STANDARD_ATMOSPHERE_PA", "DOF_NAMES", "KINDS",
-           "REFERENCES", "TRAJECTORIES", "SCENARIOS"]
+           "REFERENCES", "TRAJECTORIES", "SCENARIOS", "VEHICLE_SCENARIOS"]

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from liva_fsw.app.cli.ranges import bounded
-from liva_fsw.core.constants import DOF_NAMES, KINDS, REFERENCES, SCENARIOS
+from liva_fsw.core.constants import DOF_NAMES, KINDS, REFERENCES, SCENARIOS, VEHICLE_SCENARIOS
 
 CONTROLLERS = tuple(reversed(KINDS))     # the display order of the paper's tables: the hybrid first
 LABEL = {"hybrid": "Hybrid", "2dof": "Two-DOF i-PID", "ipid": "i-PID", "pid": "PID"}
@@ -24,7 +24,8 @@ REPORT_SEEDS = "1-20"
 def register(sub) -> None:
     p = sub.add_parser("sim", help="fly the paper's scenarios (§4) in simulation and print Tables 2-5")
     p.add_argument("--scenario", default="tracking",
-                   help=" | ".join(SCENARIOS) + " | all | a scenario .toml file (default: tracking)")
+                   help=" | ".join(SCENARIOS + VEHICLE_SCENARIOS) + " | paper (the first two) | vehicle (the last two: "
+                        "the realistic path) | all | a scenario .toml file (default: tracking)")
     p.add_argument("--controller", default="all", help=" | ".join(KINDS) + " | all (default: all)")
     p.add_argument("--seed", type=bounded("--seed", 0, 2**32 - 1, integer=True), default=None, help="random seed (default: the scenario file's)")
     p.add_argument("--seeds", metavar="LIST", default=None,
@@ -70,8 +71,18 @@ def _gains_map(specs: list[str], controllers) -> dict:
 
 
 def paper_rows() -> dict:
+    """The paper's Tables 2-5 by scenario; a vehicle scenario (``vehicle-<paper scenario>``) is
+    set beside the paper's rows of the scenario it flies through the realistic path."""
     from liva_fsw.core.config import data_path, load_toml
-    return load_toml(data_path("paper_tables.toml"))
+    rows = load_toml(data_path("paper_tables.toml"))
+    for v in VEHICLE_SCENARIOS:
+        base = v.removeprefix("vehicle-")
+        if base in rows:
+            rows[v] = rows[base]
+    return rows
+
+
+SCENARIO_SETS = {"all": SCENARIOS + VEHICLE_SCENARIOS, "paper": SCENARIOS, "vehicle": VEHICLE_SCENARIOS}
 
 
 def _chatter_cells(m: dict) -> tuple[str, str, str]:
@@ -250,7 +261,8 @@ def format_seed_tables(scenario: str, seeds_text: str, summaries: dict, paper: d
 
 def _run_seeds(args, scenarios, controllers, gmap, paper) -> int:
     from liva_fsw.app import engine
-    from liva_fsw.core.controllers import gains_path, gains_scenario
+    from liva_fsw.core.controllers import gains_path
+    from liva_fsw.sim.scenarios import load_scenario, scenario_gains
     try:
         seeds = engine.parse_seeds(args.seeds)
     except ValueError as exc:
@@ -266,7 +278,7 @@ def _run_seeds(args, scenarios, controllers, gmap, paper) -> int:
     for sname in scenarios:
         name, text = engine.scenario_text(sname)
         for c in controllers:
-            gfile = gmap.get(c) or gains_path(c, gains_scenario(name))
+            gfile = gmap.get(c) or gains_path(c, scenario_gains(load_scenario(sname)))
             gt = Path(gfile).read_text()
             for sd in seeds:
                 specs.append(engine.run_spec(scenario=(name, text), controller=c, gains_toml=gt, seed=sd,
@@ -307,13 +319,13 @@ def _run_seeds(args, scenarios, controllers, gmap, paper) -> int:
 
 def run(args) -> int:
     from liva_fsw.app.engine import figures
-    from liva_fsw.core.controllers import gains_scenario, load_gains
+    from liva_fsw.core.controllers import load_gains
     from liva_fsw.core.metrics import tracking_error
     from liva_fsw.sim.runner import simulate
-    from liva_fsw.sim.scenarios import load_scenario
+    from liva_fsw.sim.scenarios import load_scenario, scenario_gains
     from liva_fsw.core.vehicle import load_vehicle
 
-    scenarios = list(SCENARIOS) if args.scenario == "all" else [args.scenario]
+    scenarios = list(SCENARIO_SETS.get(args.scenario, (args.scenario,)))
     controllers = list(CONTROLLERS) if args.controller == "all" else [args.controller]
     for c in controllers:
         if c not in KINDS:
@@ -339,7 +351,7 @@ def run(args) -> int:
             sc = sc.with_(reference=args.trajectory)
         res, runs = {}, {}
         for c in controllers:
-            g = load_gains(c, gmap.get(c), scenario=gains_scenario(sc.name))
+            g = load_gains(c, gmap.get(c), scenario=scenario_gains(sc))
             r = simulate(sc, c, seed=args.seed, duration_s=args.duration, gains=g, vehicle=vehicle,
                          use_current_feedforward=ff, progress=not args.quiet and not args.json)
             if r.status != "ok":
