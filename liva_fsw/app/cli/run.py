@@ -15,7 +15,7 @@ import json
 import sys
 
 from liva_fsw.app.cli.ranges import bounded
-from liva_fsw.core.constants import KINDS, SCENARIOS, TRAJECTORIES
+from liva_fsw.core.constants import KINDS, SCENARIOS, TRAJECTORIES, VEHICLE_SCENARIOS
 
 
 def register(sub) -> None:
@@ -23,7 +23,7 @@ def register(sub) -> None:
     p.add_argument("--config", help="daemon config file (TOML); default with --sim: the shipped daemon_sim.toml")
     p.add_argument("--sim", action="store_true", help="simulated backend (default config daemon_sim.toml)")
     p.add_argument("--controller", choices=KINDS, help="override daemon.controller")
-    p.add_argument("--scenario", choices=SCENARIOS, help="override sim.scenario")
+    p.add_argument("--scenario", choices=SCENARIOS + VEHICLE_SCENARIOS, help="override sim.scenario")
     p.add_argument("--seed", type=bounded("--seed", 0, 2**32 - 1, integer=True), help="override sim.seed")
     p.add_argument("--duration", type=bounded("--duration", 0.0, 86400.0, lo_open=True, unit="s"), help="mission duration [s] (override mission.duration_s)")
     p.add_argument("--trajectory", choices=TRAJECTORIES, help="override mission.trajectory")

@@ -21,7 +21,7 @@ import json
 import sys
 
 from liva_fsw.app.cli.ranges import bounded
-from liva_fsw.core.constants import KINDS, REFERENCES, SCENARIOS
+from liva_fsw.core.constants import KINDS, REFERENCES, SCENARIOS, VEHICLE_SCENARIOS
 
 
 def register(sub) -> None:
@@ -30,7 +30,8 @@ def register(sub) -> None:
                                     "external board (ArduSub SITL, a bench autopilot)")
     p.add_argument("--duration", type=bounded("--duration", 0.0, 86400.0, lo_open=True, unit="s"), default=100.0, help="mission duration [s] (default 100)")
     p.add_argument("--controller", choices=KINDS, default="hybrid")
-    p.add_argument("--scenario", choices=SCENARIOS, default="tracking")
+    p.add_argument("--scenario", choices=SCENARIOS + VEHICLE_SCENARIOS, default="tracking",
+                   help="the simulated world's scenario (vehicle-*: its thrusters with the calibration file's dynamics)")
     p.add_argument("--seed", type=bounded("--seed", 0, 2**32 - 1, integer=True), default=1)
     p.add_argument("--trajectory", choices=REFERENCES, default=None,
                    help="fly this reference (default: the scenario's; r1-pool / r2-pool fit the pool's camera range)")

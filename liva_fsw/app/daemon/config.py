@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from liva_fsw.core.config import ConfigError, Section, data_path, did_you_mean, load_toml, summarise
-from liva_fsw.core.constants import KINDS, SCENARIOS, TRAJECTORIES
+from liva_fsw.core.constants import KINDS, SCENARIOS, TRAJECTORIES, VEHICLE_SCENARIOS
 from liva_fsw.core.waypoints import WaypointError, parse_waypoints
 from liva_fsw.app.daemon.failsafe import ACTIONS, HAZARDS, FailsafeConfig
 
@@ -487,7 +487,7 @@ def load_daemon_config(path: str | Path | None = None, *, sim_default: bool = Fa
     if "sim" in doc:
         s = root.sub("sim")
         sim = SimConfig(
-            scenario=s.string("scenario", "tracking", choices=SCENARIOS),
+            scenario=s.string("scenario", "tracking", choices=SCENARIOS + VEHICLE_SCENARIOS),
             seed=s.integer("seed", 1, lo=0, hi=2**32 - 1),
             clock=s.string("clock", "fast", choices=CLOCKS),
             physics_dt_s=s.number("physics_dt_s", 0.001, lo=1e-5, hi=0.01),
