@@ -66,10 +66,10 @@ def test_cli_choices_come_from_the_lists():
     from liva_fsw.app.cli import build_parser
     p = build_parser()
     run = _choices(p, "run")
-    assert tuple(run["controller"]) == C.KINDS and tuple(run["scenario"]) == C.SCENARIOS
+    assert tuple(run["controller"]) == C.KINDS and tuple(run["scenario"]) == C.SCENARIOS + C.VEHICLE_SCENARIOS
     assert tuple(run["trajectory"]) == C.TRAJECTORIES
     sitl = _choices(p, "sitl")
-    assert tuple(sitl["controller"]) == C.KINDS and tuple(sitl["scenario"]) == C.SCENARIOS
+    assert tuple(sitl["controller"]) == C.KINDS and tuple(sitl["scenario"]) == C.SCENARIOS + C.VEHICLE_SCENARIOS
     assert tuple(_choices(p, "tune")["controller"]) == C.KINDS
     assert tuple(_choices(p, "gcs", "start")["trajectory"]) == C.TRAJECTORIES
 

@@ -223,3 +223,13 @@ def test_an_unknown_gains_set_is_refused(tmp_path):
     f.write_text(text)
     with pytest.raises(ConfigError, match="gains"):
         load_scenario(f)
+
+
+def test_every_vehicle_scenario_ships_a_file_and_gains_for_every_controller():
+    from liva_fsw.core.constants import KINDS, VEHICLE_SCENARIOS
+    from liva_fsw.core.controllers import gains_path
+    for name in VEHICLE_SCENARIOS:
+        sc = load_scenario(name)
+        assert sc.name == name and sc.thruster_dynamics
+        for kind in KINDS:
+            assert gains_path(kind, scenario_gains(sc)).exists()

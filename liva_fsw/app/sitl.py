@@ -16,7 +16,9 @@ In one process:
 * the daemon with the real ``mavlink`` thruster driver (``udpout:127.0.0.1:<port>``, ESC rate
   50 Hz) and the real ``vn100`` attitude driver (binary output at 200 Hz, 921600 baud set at
   start-up), position from the in-process ``sim`` driver (ideal: 1 kHz, no latency, so that the
-  comparison with ``liva-fsw sim`` isolates the real transports).
+  comparison with ``liva-fsw sim`` isolates the real transports), or the config's own position
+  driver when it names another (``--config liva_fsw/data/daemon_sim_camera.toml``: rendered
+  camera frames through the pose mapper).
 
 With ``board_url`` (``liva-fsw sitl --board URL``) the same flight runs against an external
 board -- a real ArduSub SITL (``tcp:127.0.0.1:5760``, its SERIAL0) or a bench autopilot on a
@@ -212,7 +214,10 @@ class Sitl:
         att = DriverSpec("vn100", {"port": self.vn.port, "baud": 115200, "target_baud": self.vn_baud,
                                    "output": self.vn_output, "rate_hz": self.vn_rate_hz})
         thr = DriverSpec("mavlink", self._thruster_options())
-        pos = DriverSpec("sim", {"rate_hz": 1000.0, "latency_s": 0.0})
+        # position: the ideal in-process twin, unless the config names another position source
+        # (daemon_sim_camera.toml: the rendered pool camera through the real pose mapper)
+        pos = (cfg.position if cfg.position.name != "sim"
+               else DriverSpec("sim", {"rate_hz": 1000.0, "latency_s": 0.0}))
         sim = dataclasses.replace(cfg.sim, clock="realtime", scenario=self.scenario, seed=self.seed,
                                   auto_arm=True, exit_when_done=True)
         mission = dataclasses.replace(cfg.mission, duration_s=self.duration_s,
