@@ -63,9 +63,10 @@ ObserverState = namedtuple("ObserverState", "obs K1 K2 vp")
 ObserverState.__doc__ = """The current observer (eq. 15-17): ``obs`` rows ``OBS_*``, gains K_1, K_2
 and the vehicle's parameter tuple ``vp`` (RigidBodyParams.pack)."""
 
-Allocation = namedtuple("Allocation", "P Pinv lo hi group_of_axis n_groups K_T")
+Allocation = namedtuple("Allocation", "P Pinv lo hi group_of_axis n_groups group_limit K_T")
 Allocation.__doc__ = """Thrust allocation (eq. 19-24): the configuration matrix P, its (pseudo-)
-inverse, per-thruster limits, priority groups (Allocator.arrays) and K_T (eq. 19)."""
+inverse, per-thruster limits, priority groups and what each group may move each thruster by
+(Allocator.arrays) and K_T (eq. 19)."""
 
 # rows of ObserverState.obs
 OBS_ROWS = ("nu_hat", "nu_c_hat", "tau_c")
@@ -116,8 +117,8 @@ def _neutral(out, thr):
 
 
 # rows of the tick kernel's scratch (one allocation per tick instead of one per small vector)
-_W_Y, _W_YD, _W_YDD, _W_WDD, _W_U, _W_FH, _W_E, _W_TAU, _W_SAT = range(9)
-_W_OBS = 9                                        # 3 rows: the observer's new state
+_W_Y, _W_YD, _W_YDD, _W_WDD, _W_U, _W_FH, _W_E, _W_TAU, _W_SAT, _W_F, _W_FG = range(11)
+_W_OBS = 11                                       # 3 rows: the observer's new state
 _W_CS = _W_OBS + len(OBS_ROWS)                    # CS_ROWS rows: the controller's new state
 _W_ROWS = _W_CS + CS_ROWS
 
@@ -187,11 +188,11 @@ def tick_kernel(t, dt, ref, est, ctl, obs, alloc, thr, out, hold=False):
         _neutral(out, thr)
         return False
     P = alloc.P
-    nthr = P.shape[1]
-    F = np.empty(nthr)
+    nthr = P.shape[1]                                # 6: P is square (eq. 21), the scratch rows fit
+    F = w[_W_F]
     sat = w[_W_SAT]
     allocate_kernel(tau_b, alloc.Pinv, alloc.lo, alloc.hi, alloc.group_of_axis, alloc.n_groups,
-                    F, sat)                                                # eq. (21)-(22)
+                    alloc.group_limit, F, sat, w[_W_FG])                   # eq. (21)-(22)
     # tau_c = P F_T, eq. (23); u_applied for F_hat, eq. (26)
     ta = _mv_rows(P, F)
     ua = body_to_eta_force_t(y, (ta[0] - tau_ff[0], ta[1] - tau_ff[1], ta[2] - tau_ff[2],
