@@ -133,6 +133,15 @@ def run_chunk(k0, k1, dt, eta, nu, scene, est, ctl, obs, alloc, thr, plant, act,
     return eta, nu, k1, 0
 
 
+def with_scenario_model(vehicle: Vehicle, sc: Scenario) -> Vehicle:
+    """The vehicle as the scenario's ``[model]`` wants it: ``paper_ac_sign`` (eq. 13's A_c term
+    with the paper's sign) for the observer's model as well as the plant's."""
+    if sc.paper_ac_sign is None or sc.paper_ac_sign == vehicle.params.paper_ac_sign:
+        return vehicle
+    from dataclasses import replace
+    return replace(vehicle, params=replace(vehicle.params, paper_ac_sign=bool(sc.paper_ac_sign)))
+
+
 def current_in_body(eta: np.ndarray, cur_ned: np.ndarray) -> np.ndarray:
     """nu_c^b (eq. 10) for a whole log at once: R_b^n(Theta)^T v_c^n per row, padded to 6 (the
     plant's own ``current_body``, so the log holds the current the plant felt)."""
@@ -159,7 +168,7 @@ def simulate(scenario: str | Scenario = "tracking", controller: str = "hybrid", 
              progress: bool = False, diverge_m: float = 50.0, chunk_s: float = 1.0) -> RunResult:
     """Fly one scenario with one controller; returns the full-rate log and the paper's metrics."""
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
-    vehicle = vehicle or load_vehicle()
+    vehicle = with_scenario_model(vehicle or load_vehicle(), sc)
     gains = gains or load_gains(controller, scenario=gains_scenario(sc.name))
     if use_current_feedforward is not None:
         gains.use_current_feedforward = bool(use_current_feedforward)

@@ -58,6 +58,9 @@ class Scenario:
     # draws).  None: the draw comes from the run's own seed, after the current and the noise (so
     # every (scenario, seed) gives the numbers it always gave).
     param_seed: int | None = None
+    # [model] paper_ac_sign: the paper's printed sign of eq. 13's A_c term for the plant and the
+    # observer (None: the vehicle file's choice; see liva_fsw.core.model).
+    paper_ac_sign: bool | None = None
 
     def with_(self, **kw) -> "Scenario":
         from dataclasses import replace
@@ -87,6 +90,8 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     for s in (doc.sub_list("thruster_fault") if doc.has("thruster_fault") else []):
         faults.append(ThrusterFault(s.string("thruster"), s.number("capacity", lo=0, hi=1),
                                     s.number("t_start_s", lo=0, hi=1e5), s.boolean("known_to_allocator", False)))
+    mdl = doc.sub("model", {})
+    paper_ac = mdl.boolean("paper_ac_sign") if mdl.has("paper_ac_sign") else None
     act = doc.sub("actuation", {})
     rate = doc.number("rate_hz", lo=1, hi=1e5)
     esc = act.number("esc_rate_hz", rate, lo=1, hi=rate)
@@ -107,7 +112,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         initial_error=np.concatenate([ini.vector("position_error_m", 3, lo=-50, hi=50),
                                       np.radians(ini.vector("attitude_error_deg", 3, lo=-90, hi=90))]),
         uncertainty=unc.number("fraction", lo=0, hi=0.9),
-        disturbances=tuple(dists), faults=tuple(faults), path=str(p))
+        disturbances=tuple(dists), faults=tuple(faults), path=str(p), paper_ac_sign=paper_ac)
     doc.finish()
     return sc
 
@@ -182,10 +187,13 @@ def realise(sc: Scenario, nominal: RigidBodyParams, thruster_names, r0: np.ndarr
             noise[:, j] = np.clip(rng.standard_normal((n, 3)) * (mx / 3.0), -mx, mx)
     # model uncertainty of the simulated vehicle (the controllers and observer keep nominal)
     params = nominal
+    if sc.paper_ac_sign is not None and sc.paper_ac_sign != nominal.paper_ac_sign:
+        from dataclasses import replace
+        params = replace(nominal, paper_ac_sign=bool(sc.paper_ac_sign))
     if sc.uncertainty > 0:
         f = sc.uncertainty
         prng = rng if param_seed is None else np.random.default_rng([int(param_seed), 0x5EED])
-        params = nominal.scaled({k: prng.uniform(1 - f, 1 + f, size=np.shape(getattr(nominal, k)))
+        params = params.scaled({k: prng.uniform(1 - f, 1 + f, size=np.shape(getattr(nominal, k)))
                                  for k in ("inertia_kg_m2", "added_mass", "linear_damping", "quadratic_damping")})
     t = np.arange(n) * dt
     fext = np.zeros((n, 3))

@@ -80,7 +80,7 @@ def test_record_applied_pwm_refuses_non_finite_pwm(vehicle):
 # -- the allocation-free terms against the equations in numpy ----------------------------------
 def _np_nu_dot(eta, nu, v_c_n, tau, vp):
     from liva_fsw.core.kinematics import Rzyx
-    M, Minv, MRB, MA, D_l, D_q, W, B, r_g, r_b = vp
+    M, Minv, MRB, MA, D_l, D_q, W, B, r_g, r_b, ac_sign = vp
     R = np.array(Rzyx(eta[3], eta[4], eta[5]))
 
     def S(a):
@@ -96,7 +96,7 @@ def _np_nu_dot(eta, nu, v_c_n, tau, vp):
     nuc = np.concatenate([R.T @ v_c_n, np.zeros(3)])
     nur = nu - nuc
     sc = np.concatenate([np.cross(nu[3:], nuc[:3]), np.zeros(3)])
-    H = -C(MA, nur) - (D_l * nur + D_q * np.abs(nur) * nur) + MA @ sc
+    H = -C(MA, nur) - (D_l * nur + D_q * np.abs(nur) * nur) + ac_sign * (MA @ sc)   # A_c: -M_A S_c nu_c (corrected)
     th, ph = eta[4], eta[3]
     g = np.array([(W - B) * np.sin(th), -(W - B) * np.cos(th) * np.sin(ph), -(W - B) * np.cos(th) * np.cos(ph),
                   -(r_g[1] * W - r_b[1] * B) * np.cos(th) * np.cos(ph) + (r_g[2] * W - r_b[2] * B) * np.cos(th) * np.sin(ph),

@@ -3,12 +3,25 @@
     M nu_dot + C_RB(nu) nu = -C_A(nu_r) nu_r - D(nu_r) nu_r - g(eta) + A_c(nu_c^b) nu_r + tau_c   (13)
     M = M_A + M_RB                                                                             (14)
 
-with nu_r = nu - nu_c^b, nu_c^b the current in the body frame (eq. 9-10) and
-A_c(nu_c^b) nu_r := M_A S_c(omega) nu_c^b (the force of the body-frame current's apparent
-acceleration, eq. 12).
+with nu_r = nu - nu_c^b, nu_c^b the current in the body frame (eq. 9-10).
+
+The A_c term, corrected.  The added-mass force acts on the relative acceleration:
+M_A nu_r_dot = M_A nu_dot - M_A nu_c_dot, and for a constant, irrotational NED current the
+body-frame current turns with the body, nu_c_dot = -S_c(omega) nu_c^b (eq. 11-12).  Moving
+M_A nu_c_dot to the right-hand side gives
+
+    A_c(nu_c^b) nu_r := -M_A S_c(omega) nu_c^b          (this code, by default)
+
+The paper prints +M_A S_c(omega) nu_c^b; that sign is kept only behind the explicit option
+``[model] paper_ac_sign = true`` (vehicle file, or a scenario's ``[model]``) for reproducing its
+equations.  The check: a neutrally buoyant body (W = B, r_g = 0) carried exactly by a constant
+current while it yaws keeps a constant NED velocity, nu_lin_dot = -omega x nu_c^b, with zero
+hydrodynamic force (tests/test_core_model_current.py); with the paper's sign it is off by
+2 M_A/(m + M_A) |omega x nu_c^b| per axis.
 
 The parameters travel through the compiled kernels as one tuple ``vp`` built by
-:meth:`RigidBodyParams.pack`:  ``(M, Minv, M_RB, M_A, D_l, D_q, W, B, r_g, r_b)``.
+:meth:`RigidBodyParams.pack`:  ``(M, Minv, M_RB, M_A, D_l, D_q, W, B, r_g, r_b, ac_sign)``, with
+``ac_sign`` = -1.0 (the corrected A_c) or +1.0 (the paper's).
 
 The compiled terms come twice: ``*_t`` (inlined, 6-tuples in and out, no heap allocation: what
 the plant's RK4 and the observer run every step) and the array forms on top of them (tests,
@@ -44,11 +57,15 @@ class RigidBodyParams:
     added_mass: np.ndarray          # X_udot .. N_rdot
     linear_damping: np.ndarray      # X_u .. N_r
     quadratic_damping: np.ndarray   # X_uu .. N_rr
+    #: the paper's printed sign of A_c (eq. 13, +M_A S_c nu_c^b) instead of the corrected one
+    #: (-M_A S_c nu_c^b); only for reproducing the paper's equations (module docstring)
+    paper_ac_sign: bool = False
 
     @classmethod
     def from_section(cls, doc: Section) -> "RigidBodyParams":
         rb = doc.sub("rigid_body")
         am, ld, qd = doc.sub("added_mass"), doc.sub("linear_damping"), doc.sub("quadratic_damping")
+        mdl = doc.sub("model", {})
         return cls(
             mass_kg=rb.number("mass_kg", lo=0, lo_open=True, hi=10000.0),
             weight_n=rb.number("weight_n", lo=0, lo_open=True, hi=1e5),
@@ -59,6 +76,7 @@ class RigidBodyParams:
             added_mass=np.array([am.number(k, lo=-1e5, hi=0.0) for k in ADDED_MASS_KEYS]),
             linear_damping=np.array([ld.number(k, lo=-1e5, hi=0.0) for k in LINEAR_DAMPING_KEYS]),
             quadratic_damping=np.array([qd.number(k, lo=-1e5, hi=0.0) for k in QUADRATIC_DAMPING_KEYS]),
+            paper_ac_sign=mdl.boolean("paper_ac_sign", False),
         )
 
     def M_RB(self) -> np.ndarray:
@@ -80,12 +98,17 @@ class RigidBodyParams:
         """eq. 14."""
         return self.M_RB() + self.M_A()
 
+    @property
+    def ac_sign(self) -> float:
+        """The sign of M_A S_c(omega) nu_c^b on eq. 13's right-hand side: -1 (corrected), +1 (paper)."""
+        return 1.0 if self.paper_ac_sign else -1.0
+
     def pack(self) -> tuple:
         """Arrays for the compiled kernels."""
         M = self.M()
         return (M, np.linalg.inv(M), self.M_RB(), self.M_A(), -self.linear_damping.copy(),
                 -self.quadratic_damping.copy(), float(self.weight_n), float(self.buoyancy_n),
-                self.r_g_m.copy(), self.r_b_m.copy())
+                self.r_g_m.copy(), self.r_b_m.copy(), self.ac_sign)
 
     def scaled(self, factors: dict[str, np.ndarray]) -> "RigidBodyParams":
         """A copy with some parameter arrays multiplied element-wise (model uncertainty)."""
@@ -204,14 +227,16 @@ def current_ned(V_c, alpha_c, beta_c):
 
 
 @njit(cache=True, inline="always")
-def hydro_force_t(MA, D_l, D_q, nu_r, omega, nu_c_b):
+def hydro_force_t(MA, D_l, D_q, nu_r, omega, nu_c_b, ac_sign):
     """tau_H's current-dependent part: -C_A(nu_r) nu_r - D(nu_r) nu_r + A_c(nu_c^b) nu_r (eq. 8, 13),
     6-tuples (``omega``: 3 floats, ``nu_c_b``: its first 3 are used).
 
-    A_c(nu_c^b) nu_r := M_A S_c(omega) nu_c^b, S_c = diag(S(omega), 0) (eq. 12).
+    A_c(nu_c^b) nu_r := ac_sign M_A S_c(omega) nu_c^b, S_c = diag(S(omega), 0) (eq. 12), with
+    ac_sign = -1 (corrected: M_A nu_r_dot = M_A nu_dot - M_A nu_c_dot, nu_c_dot = -S_c nu_c^b) or
+    +1 (the paper's printed sign).
     """
     s = cross_t(omega[0], omega[1], omega[2], nu_c_b[0], nu_c_b[1], nu_c_b[2])   # S_c(omega) nu_c^b, eq. (11)-(12)
-    a = mv6_t(MA, (s[0], s[1], s[2], 0.0, 0.0, 0.0))
+    a = mv6_t(MA, (ac_sign * s[0], ac_sign * s[1], ac_sign * s[2], 0.0, 0.0, 0.0))
     C = coriolis_times_t(MA, nu_r)
     D = damping_times_t(D_l, D_q, nu_r)
     return (-C[0] - D[0] + a[0], -C[1] - D[1] + a[1], -C[2] - D[2] + a[2],
@@ -219,12 +244,13 @@ def hydro_force_t(MA, D_l, D_q, nu_r, omega, nu_c_b):
 
 
 @njit(cache=True)
-def hydro_force(MA, D_l, D_q, nu_r, omega, nu_c_b):
+def hydro_force(MA, D_l, D_q, nu_r, omega, nu_c_b, ac_sign=-1.0):
     """tau_H's current-dependent part: -C_A(nu_r) nu_r - D(nu_r) nu_r + A_c(nu_c^b) nu_r (eq. 8, 13).
 
-    A_c(nu_c^b) nu_r := M_A S_c(omega) nu_c^b, S_c = diag(S(omega), 0) (eq. 12).
+    A_c(nu_c^b) nu_r := ac_sign M_A S_c(omega) nu_c^b, S_c = diag(S(omega), 0) (eq. 12); ac_sign
+    -1 is the corrected sign, +1 the paper's (:func:`hydro_force_t`).
     """
-    return _arr6(hydro_force_t(MA, D_l, D_q, nu_r, omega, nu_c_b))
+    return _arr6(hydro_force_t(MA, D_l, D_q, nu_r, omega, nu_c_b, ac_sign))
 
 
 @njit(cache=True, inline="always")
@@ -235,12 +261,13 @@ def _sub6(a, b):
 @njit(cache=True, inline="always")
 def nu_dot_t(eta, nu, v_c_n, tau, vp):
     """Body acceleration from eq. 13 (tau = tau_c + any external wrench, body frame), 6-tuples."""
-    M, Minv, MRB, MA, D_l, D_q, W, B, r_g, r_b = vp
+    M, Minv, MRB, MA, D_l, D_q, W, B, r_g, r_b, ac_sign = vp
     nu_c_b = current_body_t(eta, v_c_n)                # eq. (10)
     nu_r = _sub6(nu, nu_c_b)
-    # eq. (13): M nu_dot = -C_RB(nu) nu - C_A(nu_r) nu_r - D(nu_r) nu_r - g(eta) + A_c(nu_c^b) nu_r + tau
+    # eq. (13): M nu_dot = -C_RB(nu) nu - C_A(nu_r) nu_r - D(nu_r) nu_r - g(eta) + A_c(nu_c^b) nu_r + tau,
+    # A_c(nu_c^b) nu_r = -M_A S_c(omega) nu_c^b (corrected sign; ac_sign = +1: the paper's)
     C = coriolis_times_t(MRB, nu)
-    H = hydro_force_t(MA, D_l, D_q, nu_r, (nu[3], nu[4], nu[5]), nu_c_b)
+    H = hydro_force_t(MA, D_l, D_q, nu_r, (nu[3], nu[4], nu[5]), nu_c_b, ac_sign)
     g = gvect_t(W, B, eta[4], eta[3], r_g, r_b)
     rhs = (-C[0] + H[0] - g[0] + tau[0], -C[1] + H[1] - g[1] + tau[1], -C[2] + H[2] - g[2] + tau[2],
            -C[3] + H[3] - g[3] + tau[3], -C[4] + H[4] - g[4] + tau[4], -C[5] + H[5] - g[5] + tau[5])

@@ -4,6 +4,9 @@
     nu_c_hat_dot   = -S_c(omega) nu_c_hat + K_2 (nu - nu_hat)                           (16)
     tau_H_hat      = -C_A(nu_r) nu_r - D(nu_r) nu_r + A_c(nu_c_hat) nu_r,  nu_r = nu_hat - nu_c_hat   (17)
 
+with A_c(nu_c_hat) nu_r = -M_A S_c(omega) nu_c_hat, the corrected sign of liva_fsw.core.model
+(the paper's +M_A S_c only with ``[model] paper_ac_sign = true``; ``vp``'s last element).
+
 with K_2 = 2 I and K_1 = (I + M_A + M_RB) K_2 (§4).  The current is irrotational (eq. 9), so the
 angular part of nu_c_hat is held at zero.  Integrated with explicit Euler at the control rate.
 """
@@ -28,9 +31,9 @@ def observer_gains(vp: tuple, k2: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
 def observer_step(dt, eta, nu, tau_c, nu_hat, nu_c_hat, K1, K2, vp):
     """Advance (nu_hat, nu_c_hat) in place by dt, given measured eta, nu and applied tau_c (body).
     (The terms as 6-tuples: no heap allocation; see liva_fsw.core.model.)"""
-    M, Minv, MRB, MA, D_l, D_q, W, B, r_g, r_b = vp
+    M, Minv, MRB, MA, D_l, D_q, W, B, r_g, r_b, ac_sign = vp
     nu_r = _sub6(nu_hat, nu_c_hat)
-    tauH = hydro_force_t(MA, D_l, D_q, nu_r, (nu[3], nu[4], nu[5]), nu_c_hat)   # tau_H_hat, eq. (17)
+    tauH = hydro_force_t(MA, D_l, D_q, nu_r, (nu[3], nu[4], nu[5]), nu_c_hat, ac_sign)   # tau_H_hat, eq. (17)
     err = _sub6(nu, nu_hat)
     C = coriolis_times_t(MRB, nu)
     g = gvect_t(W, B, eta[4], eta[3], r_g, r_b)
@@ -51,10 +54,10 @@ def observer_step(dt, eta, nu, tau_c, nu_hat, nu_c_hat, K1, K2, vp):
 @njit(cache=True, inline="always")
 def current_feedforward_t(nu, nu_c_hat, vp):
     """:func:`current_feedforward` as a 6-tuple."""
-    M, Minv, MRB, MA, D_l, D_q, W, B, r_g, r_b = vp
+    M, Minv, MRB, MA, D_l, D_q, W, B, r_g, r_b, ac_sign = vp
     omega = (nu[3], nu[4], nu[5])
-    with_c = hydro_force_t(MA, D_l, D_q, _sub6(nu, nu_c_hat), omega, nu_c_hat)
-    without = hydro_force_t(MA, D_l, D_q, nu, omega, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    with_c = hydro_force_t(MA, D_l, D_q, _sub6(nu, nu_c_hat), omega, nu_c_hat, ac_sign)
+    without = hydro_force_t(MA, D_l, D_q, nu, omega, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0), ac_sign)
     return (-(with_c[0] - without[0]), -(with_c[1] - without[1]), -(with_c[2] - without[2]),
             -(with_c[3] - without[3]), -(with_c[4] - without[4]), -(with_c[5] - without[5]))
 
