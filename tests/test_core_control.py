@@ -128,9 +128,10 @@ def test_gains_validation():
 
 
 def test_hybrid_is_2dof_on_positions_and_ipid_on_angles():
+    from liva_fsw.core.controllers import ROW_MODE
     g = load_gains("hybrid")
-    assert list(g.G[6]) == [2, 2, 2, 1, 1, 1]
-    assert list(load_gains("pid").G[6]) == [0] * 6
+    assert list(g.G[ROW_MODE]) == [2, 2, 2, 1, 1, 1]
+    assert list(load_gains("pid").G[ROW_MODE]) == [0] * 6
     assert DOF_NAMES == ("x", "y", "z", "phi", "theta", "psi")
 
 

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from liva_fsw.app import engine, tune
+from liva_fsw.core.constants import DOF_NAMES
 from liva_fsw.core.vehicle import load_vehicle
 from liva_fsw.sim.scenarios import load_scenario, realise
 
@@ -132,3 +133,31 @@ def test_run_case_reports_a_bad_run_instead_of_raising():
     assert r["status"] == "ok" and r["simulated_s"] == pytest.approx(0.5) and r["param_seed"] == 1001
     assert set(r["chatter"]["tv_us_per_s"]) == {"T1", "T2", "T3", "T4", "T5", "T6"}
     assert r["worker"].startswith("local-")
+
+
+def test_filter_a_and_freeze_variables():
+    """The command filters (one time constant for x, y, z, one for the angles) and, on request, the
+    ultra-local a are tuned; a frozen axis keeps its gains."""
+    from liva_fsw.core.controllers import load_gains
+    lay = tune.layout_for("hybrid", filters=True, tune_a=True, freeze=("theta",))
+    assert lay[-2:] == [("filter", "position"), ("filter", "attitude")]
+    assert ("x", "a") in lay and ("psi", "a") in lay and not any(ax == "theta" for ax, _ in lay)
+    assert ("x", "a") not in tune.layout_for("pid", tune_a=True)          # PID has no a
+    base = load_gains("hybrid", scenario="worst-case")
+    x0, lo, hi, step = tune.space(base, lay, 0.7, 0.3)
+    i = lay.index(("filter", "position"))
+    assert 10 ** x0[i] == pytest.approx(tune.FILTER_START_S)             # off in the file: starts at FILTER_START_S
+    x = x0.copy()
+    x[i] = np.log10(0.05)
+    x[lay.index(("filter", "attitude"))] = np.log10(0.01)
+    x[lay.index(("y", "a"))] = np.log10(3.0)
+    g = tune.apply_x(base, x, lay)
+    assert [g.get(a, "filter_s") for a in DOF_NAMES] == pytest.approx([0.05] * 3 + [0.01] * 3)
+    assert g.get("y", "a") == pytest.approx(3.0)
+    assert g.get("theta", "K_P") == base.get("theta", "K_P")
+    assert "filter_s = 0.05" in g.to_toml()
+
+
+def test_freeze_names_an_axis(capsys):
+    assert tune.run(_args(freeze="theta,pitch")) == 2
+    assert "--freeze 'pitch'" in capsys.readouterr().err

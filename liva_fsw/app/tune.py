@@ -58,6 +58,10 @@ GAIN_STEP = 0.25          # CMA-ES unit step of a log10 gain (a factor 1.8)
 WINDOW_STEP = 0.15        # ... of a log10 window
 FF_STEP = 0.03            # ... of alpha and beta
 WINDOW_BOUNDS_S = (0.02, 1.0)
+FILTER_BOUNDS_S = (1e-3, 0.5)   # the command filter's time constant (1 ms: one tick, i.e. off)
+FILTER_START_S = 0.02    # where a filter that is off in the starting gains starts
+FILTER_STEP = 0.2        # CMA-ES unit step of a log10 filter time constant
+A_STEP = 0.1             # ... of a log10 ultra-local a (--tune-a)
 CHECKPOINT_VERSION = 1
 
 
@@ -89,6 +93,13 @@ def register(sub) -> None:
     p.add_argument("--span", type=bounded("--span", 0.0, 10.0, lo_open=True), default=0.7, help="log10 bounds of each gain around the start (default 0.7)")
     p.add_argument("--ff-bound", type=bounded("--ff-bound", 0.0, 10.0, lo_open=True), default=0.3, help="bound of |alpha|, |beta| (default 0.3)")
     p.add_argument("--no-windows", action="store_true", help="keep the estimator windows of the starting gains")
+    p.add_argument("--no-filter", action="store_true",
+                   help="keep the command filters of the starting gains (default: tune one time constant for x, y, z "
+                        "and one for phi, theta, psi)")
+    p.add_argument("--freeze", default="", metavar="AXES",
+                   help="comma-separated axes whose gains stay as in the starting file (e.g. theta: the shipped vehicle "
+                        "leaves pitch to its restoring moment, so its gains change nothing)")
+    p.add_argument("--tune-a", action="store_true", help="also tune the ultra-local a of each i-PID axis (log10, +-0.5 decade)")
     p.add_argument("--effort-weight", type=bounded("--effort-weight", 0.0, 1e6), default=0.02, help="weight of ISCI (default 0.02)")
     p.add_argument("--chatter-weight", type=bounded("--chatter-weight", 0.0, 1e6), default=0.5,
                    help="weight of the chatter figure (rail-to-rail swings per second + share at a rail; default 0.5)")
@@ -110,21 +121,31 @@ def register(sub) -> None:
 # ---------------------------------------------------------------------------------------------
 # the decision variables
 
-def layout_for(kind: str, windows: bool = True) -> list[tuple[str, str]]:
+def layout_for(kind: str, windows: bool = True, filters: bool = False, tune_a: bool = False,
+               freeze=()) -> list[tuple[str, str]]:
     from liva_fsw.core.controllers import modes_for
     modes = modes_for(kind)
     lay = []
     for j, ax in enumerate(DOF_NAMES):
+        if ax in freeze:
+            continue
         lay += [(ax, "K_P"), (ax, "K_I"), (ax, "K_D")]
         if modes[j] == 2:
             lay += [(ax, "alpha"), (ax, "beta")]
+        if tune_a and modes[j] >= 1:
+            lay += [(ax, "a")]
     if windows:
         lay += [("estimator", "window_position_s"), ("estimator", "window_attitude_s")]
+    if filters:
+        lay += [("filter", "position"), ("filter", "attitude")]    # filter_s of x, y, z / phi, theta, psi
     return lay
 
 
+FILTER_AXES = {"position": ("x", "y", "z"), "attitude": ("phi", "theta", "psi")}
+
+
 def _is_log(key: str) -> bool:
-    return key in ("K_P", "K_I", "K_D", "window_position_s", "window_attitude_s")
+    return key in ("K_P", "K_I", "K_D", "a", "window_position_s", "window_attitude_s")
 
 
 def space(base, layout, span: float, ff_bound: float):
@@ -132,7 +153,20 @@ def space(base, layout, span: float, ff_bound: float):
     from liva_fsw.core.controllers import GAIN_LIMITS
     x0, lo, hi, step = [], [], [], []
     for ax, key in layout:
-        if ax == "estimator":
+        if ax == "filter":
+            v = max(base.get(a, "filter_s") for a in FILTER_AXES[key])
+            lv = math.log10(min(max(v if v > 0 else FILTER_START_S, FILTER_BOUNDS_S[0]), FILTER_BOUNDS_S[1]))
+            x0.append(lv)
+            lo.append(math.log10(FILTER_BOUNDS_S[0]))
+            hi.append(math.log10(FILTER_BOUNDS_S[1]))
+            step.append(FILTER_STEP)
+        elif key == "a":
+            lv = math.log10(base.get(ax, key))
+            x0.append(lv)
+            lo.append(lv - 0.5)
+            hi.append(lv + 0.5)
+            step.append(A_STEP)
+        elif ax == "estimator":
             v = getattr(base, key)
             lv = math.log10(min(max(v, WINDOW_BOUNDS_S[0]), WINDOW_BOUNDS_S[1]))
             x0.append(lv)
@@ -159,7 +193,10 @@ def apply_x(base, x, layout):
     g = Gains(base.kind, base.G.copy(), base.window_position_s, base.window_attitude_s,
               base.use_current_feedforward, base.integral_limit, base.source)
     for val, (ax, key) in zip(np.asarray(x, float), layout):
-        if ax == "estimator":
+        if ax == "filter":
+            for a in FILTER_AXES[key]:
+                g.set(a, filter_s=float(np.clip(10.0 ** val, *FILTER_BOUNDS_S)))
+        elif ax == "estimator":
             setattr(g, key, float(np.clip(10.0 ** val, *WINDOW_BOUNDS_S)))
         elif _is_log(key):
             g.set(ax, **{key: float(np.clip(10.0 ** val, *GAIN_LIMITS[key]))})
@@ -247,6 +284,12 @@ def _command(args, seeds, pseeds) -> str:
     parts += ["--sigma0", f"{args.sigma0:g}", "--span", f"{args.span:g}", "--ff-bound", f"{args.ff_bound:g}"]
     if args.no_windows:
         parts.append("--no-windows")
+    if args.no_filter:
+        parts.append("--no-filter")
+    if args.tune_a:
+        parts.append("--tune-a")
+    if args.freeze:
+        parts += ["--freeze", args.freeze]
     parts += ["--effort-weight", f"{args.effort_weight:g}", "--chatter-weight", f"{args.chatter_weight:g}",
               "--worst-weight", f"{args.worst_weight:g}", "--max-error", f"{args.max_error:g}",
               "--max-seconds", f"{args.max_seconds:g}", "--cma-seed", str(args.cma_seed), "-o", args.out]
@@ -259,7 +302,7 @@ def _base_gains(args, scenario_name: str):
     base = load_gains(args.controller, args.gains, scenario=gains_scenario(scenario_name))
     if args.start_from:
         other = load_gains(load_toml(args.start_from).get("controller", ""), args.start_from)
-        for key in ("K_P", "K_I", "K_D", "a"):
+        for key in ("K_P", "K_I", "K_D", "a", "filter_s"):
             base.G[ROW[key]] = other.G[ROW[key]]
         base.window_position_s, base.window_attitude_s = other.window_position_s, other.window_attitude_s
         base.use_current_feedforward = other.use_current_feedforward
@@ -303,7 +346,12 @@ def _run(args) -> int:
         raise ValueError(f"--worst-weight = {args.worst_weight!r}: a share in [0, 1]")
     cases = [(s, p) for p in pseeds for s in seeds]
     base = _base_gains(args, sname)
-    layout = layout_for(args.controller, windows=not args.no_windows)
+    freeze = [a.strip() for a in args.freeze.split(",") if a.strip()]
+    for a in freeze:
+        if a not in DOF_NAMES:
+            raise ValueError(f"--freeze {a!r}: not an axis (one of {', '.join(DOF_NAMES)})")
+    layout = layout_for(args.controller, windows=not args.no_windows, filters=not args.no_filter,
+                        tune_a=args.tune_a, freeze=freeze)
     x0, lo, hi, step = space(base, layout, args.span, args.ff_bound)
     n = len(x0)
     popsize = args.popsize or (4 + int(3 * math.log(n)))

@@ -16,6 +16,13 @@ paper's (negative) gains K' = -K.  The metrics use the paper's e_real = eta - r 
 
 u is dimensionless: tau_eta = K_T u (eq. 23, K_T = 40 per axis), i.e. u = 1 asks 40 N or 40 N m.
 
+Command filter (not in the paper; ``filter_s`` per axis in the gains file, 0 = off): the law's u
+goes through a first-order low-pass u_f += dt / (T_f + dt) (u - u_f) before allocation.  F_hat
+stays consistent because it is built from the command that really went out (u_applied, after the
+filter, allocation and saturation): the filter is part of the loop, not hidden from it.  It keeps
+the measurement noise that F_hat (an estimated second derivative) carries from reaching the
+thrusters as PWM chatter (docs/control.md).
+
 Practice points (DESIGN.md): F_hat uses the command that really reached the plant in the previous
 tick (after allocation and saturation: u_applied), never a low-passed y; y, y_dot, y_ddot come
 from the sliding-window least-squares estimator (liva_fsw.core.estimator); the integral stops
@@ -35,20 +42,22 @@ from liva_fsw.core.constants import DOF_NAMES, KINDS, SCENARIOS
 from liva_fsw.core.kinematics import wrap_angle
 
 MODE_PID, MODE_IPID, MODE_2DOF = 0, 1, 2
-GAIN_KEYS = ("K_P", "K_I", "K_D", "alpha", "beta", "a")
-# row index of each quantity in the (7, 6) gains array used by the kernels
+GAIN_KEYS = ("K_P", "K_I", "K_D", "alpha", "beta", "a", "filter_s")
+# row index of each quantity in the (8, 6) gains array used by the kernels
 ROW = {k: i for i, k in enumerate(GAIN_KEYS)}
-ROW_MODE = 6
+ROW_MODE = len(GAIN_KEYS)
+G_ROWS = ROW_MODE + 1
 G_KP, G_KI, G_KD = ROW["K_P"], ROW["K_I"], ROW["K_D"]
 G_ALPHA, G_BETA, G_A = ROW["alpha"], ROW["beta"], ROW["a"]
+G_FILTER = ROW["filter_s"]
 # rows of the controller state array ``cstate`` (CS_ROWS, 6) used by the kernels
 CS_INT_E = 0         # int(e) dt
 CS_U_APPLIED = 1     # u applied (previous tick, feedback part; what F_hat's history holds)
-CS_U = 2             # u demanded (previous tick; the anti-windup looks at its sign)
+CS_U = 2             # u demanded (previous tick, after the command filter; the anti-windup looks at its sign)
 CS_ROWS = 3
 # sane ranges, enforced on load and on every set-gains command
 GAIN_LIMITS = {"K_P": (0.0, 1e3), "K_I": (0.0, 1e3), "K_D": (0.0, 1e3),
-               "alpha": (-10.0, 10.0), "beta": (-10.0, 10.0), "a": (1e-3, 1e5)}
+               "alpha": (-10.0, 10.0), "beta": (-10.0, 10.0), "a": (1e-3, 1e5), "filter_s": (0.0, 2.0)}
 
 
 def modes_for(kind: str) -> np.ndarray:
@@ -68,7 +77,7 @@ class Gains:
     """Gains of one controller kind, plus the estimator and observer settings that go with them."""
 
     kind: str
-    G: np.ndarray                       # (7, 6): K_P, K_I, K_D, alpha, beta, a, mode
+    G: np.ndarray                       # (8, 6): K_P, K_I, K_D, alpha, beta, a, filter_s, mode
     window_position_s: float = 0.05
     window_attitude_s: float = 0.05
     use_current_feedforward: bool = False
@@ -138,14 +147,14 @@ def load_gains(kind: str, path: str | Path | None = None, scenario: str = "track
     file_kind = doc.string("controller", kind, choices=KINDS)
     if file_kind != kind:
         raise ConfigError(path, "controller", file_kind, f'"{kind}" (this file is for another controller)')
-    G = np.zeros((7, 6))
+    G = np.zeros((G_ROWS, 6))
     G[ROW_MODE] = modes_for(kind)
     axes = doc.sub("axis")
     for j, ax in enumerate(DOF_NAMES):
         sec = axes.sub(ax)
         for k in GAIN_KEYS:
             lo, hi = GAIN_LIMITS[k]
-            default = 0.0 if k in ("alpha", "beta") else (1.0 if k == "a" else None)
+            default = 0.0 if k in ("alpha", "beta", "filter_s") else (1.0 if k == "a" else None)
             if default is None:
                 G[ROW[k], j] = sec.number(k, lo=lo, hi=hi)
             else:
@@ -197,6 +206,9 @@ def control_law(dt, y, yd, ydd, wdd, ref, G, cstate, sat, int_limit, u_out, Fhat
             if mode == 2:
                 # + the PD feed-forward G of eq. (28) / (30) (sign note above): u of eq. (29) / (31)
                 u += alpha * Kp * ref[0, i] + beta * Kd * ref[1, i]
+        Tf = G[G_FILTER, i]
+        if Tf > 0.0:                                        # the command filter (module docstring)
+            u = cstate[CS_U, i] + dt / (Tf + dt) * (u - cstate[CS_U, i])
         u_out[i] = u                                        # U = [u_x .. u_psi], eq. (33)
         Fhat_out[i] = Fh
         e_out[i] = e

@@ -55,7 +55,7 @@ EstimatorState.__doc__ = """The derivative estimator (liva_fsw.core.estimator): 
 attitude] s."""
 
 ControllerState = namedtuple("ControllerState", "G cstate int_limit use_ff")
-ControllerState.__doc__ = """The six SISO laws (liva_fsw.core.controllers): gains ``G`` (7, 6),
+ControllerState.__doc__ = """The six SISO laws (liva_fsw.core.controllers): gains ``G`` (8, 6),
 state ``cstate`` (rows ``CS_*``), the integral bound ``int_limit`` (units of u) and whether the
 observer's current feed-forward is added (``use_ff``)."""
 
