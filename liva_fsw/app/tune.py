@@ -292,7 +292,12 @@ def _command(args, seeds, pseeds) -> str:
         parts += ["--freeze", args.freeze]
     parts += ["--effort-weight", f"{args.effort_weight:g}", "--chatter-weight", f"{args.chatter_weight:g}",
               "--worst-weight", f"{args.worst_weight:g}", "--max-error", f"{args.max_error:g}",
-              "--max-seconds", f"{args.max_seconds:g}", "--cma-seed", str(args.cma_seed), "-o", args.out]
+              "--max-seconds", f"{args.max_seconds:g}", "--cma-seed", str(args.cma_seed)]
+    if args.report_seeds != DEFAULT_REPORT_SEEDS:
+        parts += ["--report-seeds", args.report_seeds]
+    if args.no_report:
+        parts.append("--no-report")
+    parts += ["-o", args.out]
     return shlex.join(parts)
 
 
