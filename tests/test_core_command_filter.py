@@ -33,9 +33,13 @@ def _noisy_hold(filter_s: float, T: float = 6.0, dt: float = 1e-3, seed: int = 5
 
 
 def test_filter_off_by_default_and_in_old_files():
-    g = load_gains("hybrid", scenario="worst-case")
+    from liva_fsw.core.controllers import data_path
+    g = load_gains("hybrid", data_path("gains", "vehicle", "hybrid.toml"))   # a file without filter_s
+    assert "filter_s" not in data_path("gains", "vehicle", "hybrid.toml").read_text()
     assert np.all(g.G[G_FILTER] == 0.0)
     assert all(g.get(ax, "filter_s") == 0.0 for ax in ("x", "psi"))
+    shipped = load_gains("hybrid", scenario="worst-case")                  # the tuned worst case has one
+    assert np.all(shipped.G[G_FILTER] > 0.0)
 
 
 def test_filter_is_a_first_order_lowpass_of_u():

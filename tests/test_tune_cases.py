@@ -144,6 +144,8 @@ def test_filter_a_and_freeze_variables():
     assert ("x", "a") in lay and ("psi", "a") in lay and not any(ax == "theta" for ax, _ in lay)
     assert ("x", "a") not in tune.layout_for("pid", tune_a=True)          # PID has no a
     base = load_gains("hybrid", scenario="worst-case")
+    for ax in DOF_NAMES:
+        base.set(ax, filter_s=0.0)
     x0, lo, hi, step = tune.space(base, lay, 0.7, 0.3)
     i = lay.index(("filter", "position"))
     assert 10 ** x0[i] == pytest.approx(tune.FILTER_START_S)             # off in the file: starts at FILTER_START_S
