@@ -73,7 +73,11 @@ def test_full_disk_keeps_flying_says_so_and_closes_every_driver(tmp_path):
     with tiny_disk(tmp_path / "disk") as disk:
         if disk is None:
             pytest.skip("mounting a tmpfs is not allowed here (the subprocess test below uses RLIMIT_FSIZE)")
-        cfg = _cfg(disk)
+        # on the real-time clock, as on the vehicle: on the fast simulated clock the loop holds
+        # the GIL so much that the recorder thread writes little before the end of the flight,
+        # and the full disk is then only met at shutdown
+        cfg = _cfg(disk, duration=6.0)
+        cfg = cfg.with_(sim=dataclasses.replace(cfg.sim, clock="realtime"))
         d = Daemon(cfg, backend=SimBackend(cfg), log_path=disk / "flight.mcap", quiet=True)
 
         def watch(d, seen):
@@ -90,7 +94,7 @@ def test_full_disk_keeps_flying_says_so_and_closes_every_driver(tmp_path):
     assert st["log"]["ok"] is False and st["log"]["state"] == "failed"
     assert "No space left" in st["log"]["error"] or "Errno 28" in st["log"]["error"]
     assert seen["telemetry"]["ok"] is False
-    assert seen["mode"] in ("mission", "armed", "idle")
+    assert seen["mode"] == "mission"                  # said while flying, not at the end
     assert any(e["kind"] == "log" and e["level"] == "error" and "flight log failed" in e["message"] for e in d.events)
     assert not d.thrusters.is_open and not d.attitude.is_open and not d.position.is_open
     assert d.metrics_list and d.metrics_list[0].final and d.metrics_list[0].complete
