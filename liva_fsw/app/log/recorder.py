@@ -302,10 +302,6 @@ class McapSink:
             return None
         try:
             self._w.flush()
-            if self._f.error is not None:
-                # a write the SDK made while logging failed: it only logs that ("error logging
-                # message") and goes on, so the file object's remembered error is the signal
-                raise self._f.error
             if self.fsync:
                 self._f.fsync()
             self.health.bytes = self._bytes_closed + self._f.tell()
