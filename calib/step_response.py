@@ -32,6 +32,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from liva_fsw.calib.sweep import new_readings
+
 NEUTRAL_CONFIRM_US = 2.0
 
 
@@ -110,14 +112,7 @@ def run_steps(output, instruments, cfg: StepConfig, raw_writer=None, progress=No
         st["pwm"] = float(output.command(vec)[cfg.channel])
 
     def pump(collect: list | None) -> None:
-        new = instruments.since(st["last_t"])
-        now = clock()
-        if new:
-            st["last_t"] = new[-1].t
-            st["last_rx"] = now
-        elif now - st["last_rx"] > cfg.silence_s:
-            raise StepAbort(f"no reading from the bench instruments for {now - st['last_rx']:.2f} s "
-                            f"(rejected lines: {instruments.rejected}, last: {instruments.last_reject})")
+        new = new_readings(instruments, st, clock(), cfg.silence_s, StepAbort)
         for s in new:
             res.samples += 1
             if s.current_a > cfg.max_current_a:

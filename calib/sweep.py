@@ -27,6 +27,19 @@ class SweepAbort(RuntimeError):
     """The sweep stopped itself (over-current, silent instruments); the thruster is at neutral."""
 
 
+def new_readings(instruments, state: dict, now: float, silence_s: float, abort=SweepAbort) -> list:
+    """The bench readings since ``state["last_t"]`` (``state``'s stamps updated); ``abort`` raised
+    when the instruments have said nothing for ``silence_s`` (the sweep's and the step mode's check)."""
+    new = instruments.since(state["last_t"])
+    if new:
+        state["last_t"] = new[-1].t
+        state["last_rx"] = now
+    elif now - state["last_rx"] > silence_s:
+        raise abort(f"no reading from the bench instruments for {now - state['last_rx']:.2f} s "
+                    f"(rejected lines: {instruments.rejected}, last: {instruments.last_reject})")
+    return new
+
+
 def sweep_plan(lo_us: float, hi_us: float, step_us: float, neutral_us: float) -> list[tuple[float, int]]:
     """PWM steps (value, direction): neutral -> hi (up), hi -> lo (down), lo -> neutral (up), so
     every interior PWM is visited once in each direction (hysteresis shows up)."""
@@ -116,14 +129,7 @@ def run_sweep(output, instruments, cfg: SweepConfig, raw_writer=None, progress=N
         state["pwm"] = float(sent[cfg.channel])
 
     def pump(collect: list | None = None) -> None:
-        new = instruments.since(state["last_t"])
-        now = clock()
-        if new:
-            state["last_t"] = new[-1].t
-            state["last_rx"] = now
-        elif now - state["last_rx"] > cfg.silence_s:
-            raise SweepAbort(f"no reading from the bench instruments for {now - state['last_rx']:.2f} s "
-                             f"(rejected lines: {instruments.rejected}, last: {instruments.last_reject})")
+        new = new_readings(instruments, state, clock(), cfg.silence_s, SweepAbort)
         for s in new:
             res.samples += 1
             if raw_writer is not None:
