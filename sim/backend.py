@@ -86,6 +86,14 @@ class SimBackend(Backend):
     def metadata(self) -> dict:
         return {"scenario": self.sim.scenario, "seed": self.sim.seed}
 
+    def thrusters_have_dynamics(self) -> bool:
+        """The simulated thrusters lag only in a scenario that gives them dynamics
+        (``[actuation] thruster_dynamics``, e.g. vehicle-tracking)."""
+        if self.world is not None:
+            return bool(self.world.scenario.thruster_dynamics)
+        from liva_fsw.sim.scenarios import load_scenario
+        return bool(load_scenario(self.sim.scenario).thruster_dynamics)
+
     def close(self) -> None:
         if self.world is not None:
             self.world.stop()

@@ -249,6 +249,10 @@ def simulate(scenario: str | Scenario = "tracking", controller: str = "hybrid", 
     r0 = ref.eval(0.0)[0]
     rl: Realisation = realise(sc, vehicle.params, vehicle.thruster_names, r0, seed=seed, duration_s=duration_s)
     pipe = ControlPipeline(vehicle, gains, controller, rl.dt)
+    if sc.thruster_dynamics and sc.thrust_model:
+        # F_hat's history carries the calibration's model of the thrusters (core.thrust_response),
+        # as the vehicle's daemon does: dead time + the board's median latency, first order, slew
+        pipe.set_thrust_model(vehicle.thrusters.dynamics, sc.actuation_latency_s)
     pipe.vehicle.allocator.set_capacity(np.ones(6))
     eta = rl.eta0.copy()
     nu = np.zeros(6)

@@ -57,6 +57,10 @@ class Scenario:
     # [actuation] thruster_dynamics: the plant's thrusters follow the calibration file's dynamics
     # (dead time, spin-up/-down, slew limit; liva_fsw.sim.plant); false: thrust follows PWM at once
     thruster_dynamics: bool = False
+    # [actuation] thrust_model: with thruster dynamics, F_hat's command history carries the
+    # calibration's model of them (liva_fsw.core.thrust_response), as the vehicle's daemon does;
+    # false: F_hat takes the command for the thrust (the paper's assumption)
+    thrust_model: bool = True
     # [sensors]: the estimator's samples at the sensors' rates, latencies and stamps (as the
     # daemon gets them from its drivers); the defaults are the paper's ideal 1 kHz, no latency
     imu_rate_hz: float = 0.0            # 0: the control rate
@@ -131,7 +135,8 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         raise ConfigError(p, "gains", gains, "a shipped gains set: one of " + ", ".join(known))
     sc = Scenario(
         esc_rate_hz=esc, actuation_latency_s=lat, actuation_latency_p99_s=p99,
-        thruster_dynamics=act.boolean("thruster_dynamics", False), gains=gains, **sensors,
+        thruster_dynamics=act.boolean("thruster_dynamics", False),
+        thrust_model=act.boolean("thrust_model", True), gains=gains, **sensors,
         name=doc.string("name"), description=doc.string("description", ""),
         reference=doc.string("reference", choices=REFERENCES),
         duration_s=doc.number("duration_s", lo=0, lo_open=True, hi=1e5),

@@ -174,6 +174,7 @@ def test_the_estimator_gets_stamped_samples_at_sensor_rates_as_in_the_daemon(veh
     r = simulate(sc, "hybrid", duration_s=0.6)
     assert r.status == "ok"
     pipe = ControlPipeline(vehicle, load_gains("hybrid", scenario="vehicle"), "hybrid", r.dt)
+    pipe.set_thrust_model(vehicle.thrusters.dynamics, sc.actuation_latency_s)   # as the daemon's
     ref = reference(sc.reference)
     meas = r.log["eta_meas"]
     n_cam = n_imu = 0

@@ -45,14 +45,18 @@ from liva_fsw.core.estimator import (WH_U, est_eval, est_push, est_reset, new_st
 from liva_fsw.core.kinematics import body_to_eta_force_t, eta_to_body_force_t, nu_from_eta_dot_t
 from liva_fsw.core.constants import DOF_NAMES
 from liva_fsw.core.observer import current_feedforward_t, observer_gains, observer_step
+from liva_fsw.core.thrust_response import (TR_F, configure_thrust_response, new_thrust_response, tr_advance,
+                                          tr_push, tr_reset)
 from liva_fsw.core.thruster import ThrusterGrid, grid_force_to_pwm, grid_pwm_to_force
 
 # -- the kernel state ------------------------------------------------------------------------
-EstimatorState = namedtuple("EstimatorState", "tb yb meta es wt wh wmeta win")
+EstimatorState = namedtuple("EstimatorState", "tb yb meta es wt wh wmeta win tr_x tr_t tr_f tr_meta")
 EstimatorState.__doc__ = """The derivative estimator (liva_fsw.core.estimator): samples ``tb``,
 ``yb``, ``meta`` and running sums ``es`` per sensor group, the command history ``wt``, ``wh``,
-``wmeta`` behind the matched F_hat (eq. 26), and the window per group ``win`` = [position,
-attitude] s."""
+``wmeta`` behind the matched F_hat (eq. 26), the window per group ``win`` = [position,
+attitude] s, and the model of the thrust the commands make (``tr_*``,
+liva_fsw.core.thrust_response: off unless the thrusters have dynamics), whose output is what that
+history holds when it is on."""
 
 ControllerState = namedtuple("ControllerState", "G cstate int_limit use_ff")
 ControllerState.__doc__ = """The six SISO laws (liva_fsw.core.controllers): gains ``G`` (8, 6),
@@ -94,11 +98,12 @@ R_NU_C_HAT = R["nu_c_hat"]
 R_TAU_FF = R["tau_ff"]              # the current feed-forward wrench (0 when off)
 
 
-def new_estimator(window_position_s: float, window_attitude_s: float) -> EstimatorState:
+def new_estimator(window_position_s: float, window_attitude_s: float, n_thrusters: int = 6) -> EstimatorState:
     tb, yb, meta = new_state()
     wt, wh, wmeta = new_w_history()
     return EstimatorState(tb, yb, meta, new_sums(), wt, wh, wmeta,
-                          np.array([window_position_s, window_attitude_s], dtype=float))
+                          np.array([window_position_s, window_attitude_s], dtype=float),
+                          *new_thrust_response(n_thrusters))
 
 
 @njit(cache=True)
@@ -145,7 +150,7 @@ def tick_kernel(t, dt, ref, est, ctl, obs, alloc, thr, out, hold=False):
     yd = w[_W_YD]
     ydd = w[_W_YDD]
     wdd = w[_W_WDD]
-    tb, yb, meta, es, wt, wh, wmeta, win = est          # once: a field read in a loop costs a refcount
+    tb, yb, meta, es, wt, wh, wmeta, win, tr_x, tr_t, tr_f, tr_meta = est   # once: a field read in a loop costs a refcount
     for g in range(2):
         s = slice(3 * g, 3 * g + 3)                     # group g's axes
         n = est_eval(tb, yb, meta, es, g, t, win[g], y[s], yd[s], ydd[s], wdd[s])
@@ -205,7 +210,15 @@ def tick_kernel(t, dt, ref, est, ctl, obs, alloc, thr, out, hold=False):
         obs.obs[OBS_TAU_C, i] = ta[i]
         cstate[CS_U_APPLIED, i] = ua[i] / K_T[i]
         cstate[CS_U, i] = u[i]
-    if hold and wmeta[1] > 0:
+    if tr_meta[0] != 0:
+        # thrusters with dynamics: the history holds the thrust the model says acts now
+        if not hold:
+            tr_push(tr_t, tr_f, tr_meta, t, F)                             # sent now
+        tr_advance(tr_x, tr_t, tr_f, tr_meta, t)
+        um = w[_W_FG]
+        _model_u(y, tr_x, P, K_T, tau_ff, um)
+        w_record(wt, wh, wmeta, t, um)
+    elif hold and wmeta[1] > 0:
         w_record(wt, wh, wmeta, t, wh[(wmeta[0] - 1) % wt.shape[0], WH_U])   # (reads the previous row, writes the next)
     else:
         w_record(wt, wh, wmeta, t, cstate[CS_U_APPLIED])
@@ -250,18 +263,45 @@ def _mv_rows(P, F):
     return (a0, a1, a2, a3, a4, a5)
 
 
+@njit(cache=True, inline="always")
+def _model_u(eta, tr_x, P, K_T, tau_ff, u_out):
+    """u = J^-T (P F - tau_ff) / K_T of the modelled thrust F (``tr_x[:, TR_F]``), into u_out."""
+    a0 = 0.0
+    a1 = 0.0
+    a2 = 0.0
+    a3 = 0.0
+    a4 = 0.0
+    a5 = 0.0
+    for j in range(P.shape[1]):
+        f = tr_x[j, TR_F]
+        a0 += P[0, j] * f
+        a1 += P[1, j] * f
+        a2 += P[2, j] * f
+        a3 += P[3, j] * f
+        a4 += P[4, j] * f
+        a5 += P[5, j] * f
+    ua = body_to_eta_force_t(eta, (a0 - tau_ff[0], a1 - tau_ff[1], a2 - tau_ff[2], a3 - tau_ff[3],
+                                   a4 - tau_ff[4], a5 - tau_ff[5]))
+    for i in range(6):
+        u_out[i] = ua[i] / K_T[i]
+
+
 @njit(cache=True)
 def record_applied_kernel(t, thrust_n, est, ctl, alloc, out):
     """The thrust that really went out at time t (the PWM on the wire read back through the
     calibration table) becomes the applied command of the tick at t: u_applied = J^-T (P F_T -
     tau_ff) / K_T, held by the command history behind F_hat (eq. 26) until the next record.
     Must follow that tick (``out`` holds its eta_hat and tau_ff).  Returns False, changing
-    nothing, when no tick was recorded at t or a value is not finite."""
-    return _record_core(t, thrust_n, est.wt, est.wh, est.wmeta, ctl.cstate, alloc.P, alloc.K_T, out)
+    nothing, when no tick was recorded at t or a value is not finite.
+
+    With the thrust model on (thrusters with dynamics), the thrust becomes a command the model
+    takes in, and the history holds the model's thrust at t (which a dead time leaves unchanged)."""
+    return _record_core(t, thrust_n, est.wt, est.wh, est.wmeta, est.tr_x, est.tr_t, est.tr_f, est.tr_meta,
+                        ctl.cstate, alloc.P, alloc.K_T, out)
 
 
 @njit(cache=True, inline="always")
-def _record_core(t, thrust_n, wt, wh, wmeta, cstate, P, K_T, out):
+def _record_core(t, thrust_n, wt, wh, wmeta, tr_x, tr_t, tr_f, tr_meta, cstate, P, K_T, out):
     """:func:`record_applied_kernel` on the arrays it touches."""
     nmax = wt.shape[0]
     if wmeta[1] == 0:
@@ -272,6 +312,15 @@ def _record_core(t, thrust_n, wt, wh, wmeta, cstate, P, K_T, out):
     for i in range(thrust_n.shape[0]):
         if not np.isfinite(thrust_n[i]):
             return False
+    if tr_meta[0] != 0:
+        tr_push(tr_t, tr_f, tr_meta, t, thrust_n)
+        tr_advance(tr_x, tr_t, tr_f, tr_meta, t)
+        tff = out[R_TAU_FF]
+        um = cstate[CS_U_APPLIED]
+        _model_u(out[R_ETA_HAT], tr_x, P, K_T, (tff[0], tff[1], tff[2], tff[3], tff[4], tff[5]), um)
+        for i in range(6):
+            wh[newest, WH_U, i] = um[i]
+        return True
     ta = _mv_rows(P, thrust_n)
     ua = body_to_eta_force_t(out[R_ETA_HAT], (ta[0] - out[R_TAU_FF, 0], ta[1] - out[R_TAU_FF, 1],
                                               ta[2] - out[R_TAU_FF, 2], ta[3] - out[R_TAU_FF, 3],
@@ -327,7 +376,7 @@ def _step_t(t, dt, ref, est, ctl, obs, alloc, thr, out, hold, ta, ya, tp, yp, th
 
 
 @njit(cache=True)
-def _record_applied_pwm_t(t, pwm_us, thr, wt, wh, wmeta, cstate, P, K_T, out, thrust):
+def _record_applied_pwm_t(t, pwm_us, thr, wt, wh, wmeta, tr_x, tr_t, tr_f, tr_meta, cstate, P, K_T, out, thrust):
     """:func:`record_applied_kernel` of the PWM that went out, read back through the calibration
     table (``grid_pwm_to_force``) in the same call; only the arrays it touches are passed (each
     argument costs the call from Python its unboxing)."""
@@ -335,7 +384,7 @@ def _record_applied_pwm_t(t, pwm_us, thr, wt, wh, wmeta, cstate, P, K_T, out, th
         if not np.isfinite(pwm_us[i]):
             return False
     grid_pwm_to_force(ThrusterGrid(*thr), pwm_us, thrust)
-    return _record_core(t, thrust, wt, wh, wmeta, cstate, P, K_T, out)
+    return _record_core(t, thrust, wt, wh, wmeta, tr_x, tr_t, tr_f, tr_meta, cstate, P, K_T, out)
 
 
 class TickOutput:
@@ -383,7 +432,8 @@ class ControlPipeline:
         self.dt = float(dt)
         self.vp = vehicle.params.pack()
         K1, K2 = observer_gains(self.vp)
-        self.est = new_estimator(gains.window_position_s, gains.window_attitude_s)
+        self.est = new_estimator(gains.window_position_s, gains.window_attitude_s,
+                                 vehicle.allocator.P.shape[1])
         self.observer = ObserverState(np.zeros((len(OBS_ROWS), 6)), K1, K2, self.vp)
         self.cstate = np.zeros((CS_ROWS, 6))
         self.thr: ThrusterGrid = vehicle.thrusters.grid
@@ -425,12 +475,25 @@ class ControlPipeline:
     def set_gains(self, axis: str, **values: float) -> None:
         self.gains.set(axis, **values)
 
+    def set_thrust_model(self, dynamics, latency_s: float = 0.0) -> None:
+        """Carry the thrusters' dynamics in the command history behind F_hat (eq. 26;
+        liva_fsw.core.thrust_response): ``dynamics`` one ``ThrusterDynamics`` per thruster (the
+        calibration file's ``vehicle.thrusters.dynamics``) and ``latency_s`` the board path's
+        latency from send to output; ``None`` turns it off (the command is the force: the paper's
+        thrusters).  The model restarts from zero thrust."""
+        configure_thrust_response(self.est.tr_x, self.est.tr_meta, dynamics, latency_s)
+
+    @property
+    def thrust_model_on(self) -> bool:
+        return bool(self.est.tr_meta[0])
+
     def set_capacity(self, capacity) -> None:
         self.vehicle.allocator.set_capacity(capacity)
 
     def reset(self, t: float | None = None, eta_meas=None) -> None:
         est_reset(self.est.meta, self.est.es)
         self.est.wmeta[:] = 0
+        tr_reset(self.est.tr_x, self.est.tr_meta)
         self.cstate[:] = 0.0
         self.observer.obs[:] = 0.0
         self.out[:] = 0.0
@@ -520,7 +583,8 @@ class ControlPipeline:
             if pwm_us.shape != self._thrust.shape:
                 return False
         est = self.est
-        return _record_applied_pwm_t(t, pwm_us, self._thr_t, est.wt, est.wh, est.wmeta, self.cstate,
+        return _record_applied_pwm_t(t, pwm_us, self._thr_t, est.wt, est.wh, est.wmeta, est.tr_x, est.tr_t,
+                                     est.tr_f, est.tr_meta, self.cstate,
                                      self.vehicle.allocator.P, self.K_T, self.out, self._thrust)
 
     def warm_up(self) -> None:

@@ -358,6 +358,11 @@ class Backend:
         """What the flight log records about the backend (scenario, seed)."""
         return {"scenario": "", "seed": ""}
 
+    def thrusters_have_dynamics(self) -> bool:
+        """Whether the thrusters lag their command (dead time, spin-up): real ones always do, so
+        the daemon's ``thrust_model = "auto"`` carries the calibration's dynamics behind F_hat."""
+        return True
+
     def close(self) -> None:
         """The daemon has closed its drivers."""
 

@@ -148,6 +148,10 @@ class DaemonConfig:
     spin_us: float = 100.0               # busy-wait before each deadline (docs/daemon.md, "Timing")
     gains_in_mission: bool = False          # set_gains refused while a mission flies unless true
     gain_change_ratio: float = 2.0          # set_gains: each gain within this factor of the flying set
+    # F_hat's model of the thrust (liva_fsw.core.thrust_response): "auto" = the calibration's
+    # dynamics when the backend's thrusters have them (real ones do), "calibration", "none"
+    thrust_model: str = "auto"
+    thrust_model_latency_s: float = 0.004   # send -> board output (ArduSub's measured median)
     live: LiveConfig = field(default_factory=LiveConfig)
 
     @property
@@ -527,6 +531,8 @@ def load_daemon_config(path: str | Path | None = None, *, sim_default: bool = Fa
         spin_us=d.number("spin_us", 100.0, lo=0.0, hi=1000.0),
         gains_in_mission=d.boolean("gains_in_mission", False),
         gain_change_ratio=d.number("gain_change_ratio", 2.0, lo=1.0, hi=100.0),
+        thrust_model=d.string("thrust_model", "auto", choices=("auto", "calibration", "none")),
+        thrust_model_latency_s=d.number("thrust_model_latency_s", 0.004, lo=0.0, hi=1.0),
         attitude=drivers["attitude"],
         position=drivers["position"],
         thrusters=drivers["thrusters"],

@@ -130,6 +130,9 @@ class Daemon:
         self.backend = backend if backend is not None else Backend()
         check_clock(cfg)            # a fast simulated clock cannot drive a real device: refused here
         self.backend.setup(self.vehicle, mission_duration_s=self.mission_duration)
+        tm = cfg.thrust_model
+        if tm == "calibration" or (tm == "auto" and self.backend.thrusters_have_dynamics()):
+            self.pipe.set_thrust_model(self.vehicle.thrusters.dynamics, cfg.thrust_model_latency_s)
         self.clock = clock_for(self.backend, spin_s=cfg.spin_us * 1e-6)
         self.attitude = self.backend.make_driver("attitude", cfg.attitude.name, cfg.attitude.options)
         self.position = self.backend.make_driver("position", cfg.position.name, cfg.position.options)
