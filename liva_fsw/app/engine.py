@@ -90,11 +90,13 @@ def scenario_text(name_or_path: str) -> tuple[str, str]:
 
 def run_spec(*, scenario: tuple[str, str], controller: str, gains_toml: str, seed: int,
              param_seed: int | None = None, duration_s: float | None = None, reference: str | None = None,
-             uncertainty: float | None = None, vehicle: str | None = None, tag=None) -> dict:
+             uncertainty: float | None = None, vehicle: str | None = None, tag=None,
+             thrust_model: bool | None = None) -> dict:
     """One run as a plain dict that pickles small and means the same on any worker."""
     return {"scenario": scenario, "controller": controller, "gains": gains_toml, "seed": int(seed),
             "param_seed": None if param_seed is None else int(param_seed), "duration_s": duration_s,
-            "reference": reference, "uncertainty": uncertainty, "vehicle": vehicle, "tag": tag}
+            "reference": reference, "uncertainty": uncertainty, "vehicle": vehicle, "tag": tag,
+            "thrust_model": thrust_model}
 
 
 _CACHE: dict = {}
@@ -167,6 +169,8 @@ def run_case(spec: dict) -> dict:
             kw["reference"] = spec["reference"]
         if spec.get("uncertainty") is not None:
             kw["uncertainty"] = float(spec["uncertainty"])
+        if spec.get("thrust_model") is not None:
+            kw["thrust_model"] = bool(spec["thrust_model"])
         if kw:
             sc = sc.with_(**kw)
         vehicle = _vehicle(spec.get("vehicle"))

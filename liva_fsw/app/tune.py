@@ -61,6 +61,9 @@ WINDOW_BOUNDS_S = (0.02, 1.0)
 FILTER_BOUNDS_S = (1e-3, 0.5)   # the command filter's time constant (1 ms: one tick, i.e. off)
 FILTER_START_S = 0.02    # where a filter that is off in the starting gains starts
 FILTER_STEP = 0.2        # CMA-ES unit step of a log10 filter time constant
+PREDICT_BOUNDS_S = (0.0, 0.3)   # the dead-time predictor's horizon (controllers: predict_s)
+PREDICT_START_S = 0.11          # the start when the file has none: the thrusters' dead time
+PREDICT_STEP = 0.03
 A_STEP = 0.1             # ... of a log10 ultra-local a (--tune-a)
 CHECKPOINT_VERSION = 1
 
@@ -99,6 +102,9 @@ def register(sub) -> None:
     p.add_argument("--freeze", default="", metavar="AXES",
                    help="comma-separated axes whose gains stay as in the starting file (e.g. theta: the shipped vehicle "
                         "leaves pitch to its restoring moment, so its gains change nothing)")
+    p.add_argument("--predict", action="store_true",
+                   help="also tune the dead-time predictor's horizon predict_s (one for x, y, z, one for phi, "
+                        "theta, psi; 0-0.3 s): for scenarios whose thrusters lag (vehicle-*)")
     p.add_argument("--tune-a", action="store_true", help="also tune the ultra-local a of each i-PID axis (log10, +-0.5 decade)")
     p.add_argument("--effort-weight", type=bounded("--effort-weight", 0.0, 1e6), default=0.02, help="weight of ISCI (default 0.02)")
     p.add_argument("--chatter-weight", type=bounded("--chatter-weight", 0.0, 1e6), default=0.5,
@@ -122,7 +128,7 @@ def register(sub) -> None:
 # the decision variables
 
 def layout_for(kind: str, windows: bool = True, filters: bool = False, tune_a: bool = False,
-               freeze=()) -> list[tuple[str, str]]:
+               freeze=(), predict: bool = False) -> list[tuple[str, str]]:
     from liva_fsw.core.controllers import modes_for
     modes = modes_for(kind)
     lay = []
@@ -138,6 +144,8 @@ def layout_for(kind: str, windows: bool = True, filters: bool = False, tune_a: b
         lay += [("estimator", "window_position_s"), ("estimator", "window_attitude_s")]
     if filters:
         lay += [("filter", "position"), ("filter", "attitude")]    # filter_s of x, y, z / phi, theta, psi
+    if predict and kind != "pid":
+        lay += [("predict", "position"), ("predict", "attitude")]  # predict_s of x, y, z / phi, theta, psi
     return lay
 
 
@@ -153,7 +161,13 @@ def space(base, layout, span: float, ff_bound: float):
     from liva_fsw.core.controllers import GAIN_LIMITS
     x0, lo, hi, step = [], [], [], []
     for ax, key in layout:
-        if ax == "filter":
+        if ax == "predict":
+            v = max(base.get(a, "predict_s") for a in FILTER_AXES[key])
+            x0.append(float(np.clip(v if v > 0 else PREDICT_START_S, *PREDICT_BOUNDS_S)))
+            lo.append(PREDICT_BOUNDS_S[0])
+            hi.append(PREDICT_BOUNDS_S[1])
+            step.append(PREDICT_STEP)
+        elif ax == "filter":
             v = max(base.get(a, "filter_s") for a in FILTER_AXES[key])
             lv = math.log10(min(max(v if v > 0 else FILTER_START_S, FILTER_BOUNDS_S[0]), FILTER_BOUNDS_S[1]))
             x0.append(lv)
@@ -193,7 +207,10 @@ def apply_x(base, x, layout):
     g = Gains(base.kind, base.G.copy(), base.window_position_s, base.window_attitude_s,
               base.use_current_feedforward, base.integral_limit, base.source)
     for val, (ax, key) in zip(np.asarray(x, float), layout):
-        if ax == "filter":
+        if ax == "predict":
+            for a in FILTER_AXES[key]:
+                g.set(a, predict_s=float(np.clip(val, *PREDICT_BOUNDS_S)))
+        elif ax == "filter":
             for a in FILTER_AXES[key]:
                 g.set(a, filter_s=float(np.clip(10.0 ** val, *FILTER_BOUNDS_S)))
         elif ax == "estimator":
@@ -288,6 +305,8 @@ def _command(args, seeds, pseeds) -> str:
         parts.append("--no-filter")
     if args.tune_a:
         parts.append("--tune-a")
+    if args.predict:
+        parts.append("--predict")
     if args.freeze:
         parts += ["--freeze", args.freeze]
     parts += ["--effort-weight", f"{args.effort_weight:g}", "--chatter-weight", f"{args.chatter_weight:g}",
@@ -307,7 +326,7 @@ def _base_gains(args, scenario_name: str):
     base = load_gains(args.controller, args.gains, scenario=gains_scenario(scenario_name))
     if args.start_from:
         other = load_gains(load_toml(args.start_from).get("controller", ""), args.start_from)
-        for key in ("K_P", "K_I", "K_D", "a", "filter_s"):
+        for key in ("K_P", "K_I", "K_D", "a", "filter_s", "predict_s"):
             base.G[ROW[key]] = other.G[ROW[key]]
         base.window_position_s, base.window_attitude_s = other.window_position_s, other.window_attitude_s
         base.use_current_feedforward = other.use_current_feedforward
@@ -356,7 +375,7 @@ def _run(args) -> int:
         if a not in DOF_NAMES:
             raise ValueError(f"--freeze {a!r}: not an axis (one of {', '.join(DOF_NAMES)})")
     layout = layout_for(args.controller, windows=not args.no_windows, filters=not args.no_filter,
-                        tune_a=args.tune_a, freeze=freeze)
+                        tune_a=args.tune_a, freeze=freeze, predict=args.predict)
     x0, lo, hi, step = space(base, layout, args.span, args.ff_bound)
     n = len(x0)
     popsize = args.popsize or (4 + int(3 * math.log(n)))

@@ -16,6 +16,15 @@ paper's (negative) gains K' = -K.  The metrics use the paper's e_real = eta - r 
 
 u is dimensionless: tau_eta = K_T u (eq. 23, K_T = 40 per axis), i.e. u = 1 asks 40 N or 40 N m.
 
+Dead-time predictor (not in the paper; ``predict_s`` = H per axis in the gains file, 0 = off, only
+with the thrusters' model on, liva_fsw.core.thrust_response).  A thruster's thrust answers a new
+command only after its dead time (~0.11 s) and spin-up: feedback on the error now acts on the
+vehicle H later.  The i-PID's own model says how the axis moves meanwhile: y_ddot = F_hat +
+a u_applied(s) (eq. 25), with F_hat held and u_applied(s) the thrust the commands already sent
+will make (the model's forecast).  Integrated H ahead it gives y_p, y_dot_p; the PID terms act on
+e_p = y*(t + H) - y_p (y* extrapolated to second order), i.e. on the error the new command can
+still change.  With exact F_hat this is a Smith predictor built from the ultra-local model.
+
 Command filter (not in the paper; ``filter_s`` per axis in the gains file, 0 = off): the law's u
 goes through a first-order low-pass u_f += dt / (T_f + dt) (u - u_f) before allocation.  F_hat
 stays consistent because it is built from the command that really went out (u_applied, after the
@@ -42,7 +51,7 @@ from liva_fsw.core.constants import DOF_NAMES, KINDS, SCENARIOS
 from liva_fsw.core.kinematics import wrap_angle
 
 MODE_PID, MODE_IPID, MODE_2DOF = 0, 1, 2
-GAIN_KEYS = ("K_P", "K_I", "K_D", "alpha", "beta", "a", "filter_s")
+GAIN_KEYS = ("K_P", "K_I", "K_D", "alpha", "beta", "a", "filter_s", "predict_s")
 # row index of each quantity in the (8, 6) gains array used by the kernels
 ROW = {k: i for i, k in enumerate(GAIN_KEYS)}
 ROW_MODE = len(GAIN_KEYS)
@@ -50,6 +59,7 @@ G_ROWS = ROW_MODE + 1
 G_KP, G_KI, G_KD = ROW["K_P"], ROW["K_I"], ROW["K_D"]
 G_ALPHA, G_BETA, G_A = ROW["alpha"], ROW["beta"], ROW["a"]
 G_FILTER = ROW["filter_s"]
+G_PREDICT = ROW["predict_s"]
 # rows of the controller state array ``cstate`` (CS_ROWS, 6) used by the kernels
 CS_INT_E = 0         # int(e) dt
 CS_U_APPLIED = 1     # u applied (previous tick, feedback part; what F_hat's history holds)
@@ -57,7 +67,8 @@ CS_U = 2             # u demanded (previous tick, after the command filter; the 
 CS_ROWS = 3
 # sane ranges, enforced on load and on every set-gains command
 GAIN_LIMITS = {"K_P": (0.0, 1e3), "K_I": (0.0, 1e3), "K_D": (0.0, 1e3),
-               "alpha": (-10.0, 10.0), "beta": (-10.0, 10.0), "a": (1e-3, 1e5), "filter_s": (0.0, 2.0)}
+               "alpha": (-10.0, 10.0), "beta": (-10.0, 10.0), "a": (1e-3, 1e5), "filter_s": (0.0, 2.0),
+               "predict_s": (0.0, 1.0)}
 
 
 def modes_for(kind: str) -> np.ndarray:
@@ -154,7 +165,7 @@ def load_gains(kind: str, path: str | Path | None = None, scenario: str = "track
         sec = axes.sub(ax)
         for k in GAIN_KEYS:
             lo, hi = GAIN_LIMITS[k]
-            default = 0.0 if k in ("alpha", "beta", "filter_s") else (1.0 if k == "a" else None)
+            default = 0.0 if k in ("alpha", "beta", "filter_s", "predict_s") else (1.0 if k == "a" else None)
             if default is None:
                 G[ROW[k], j] = sec.number(k, lo=lo, hi=hi)
             else:
@@ -173,10 +184,16 @@ def load_gains(kind: str, path: str | Path | None = None, scenario: str = "track
 
 
 @njit(cache=True)
-def control_law(dt, y, yd, ydd, wdd, ref, G, cstate, sat, int_limit, u_out, Fhat_out, e_out):
+def control_law(dt, y, yd, ydd, wdd, ref, G, cstate, sat, int_limit, u_out, Fhat_out, e_out,
+                u_fc=None, h_fc=0.0):
     """Six SISO laws (eq. 26-33).  ``wdd`` is the applied command seen through the estimator's
     window (liva_fsw.core.estimator, "matched estimate of F").  ``cstate`` rows ``CS_*``: int(e),
-    u_applied (previous tick, feedback part), u demanded (previous tick).  Writes u, F_hat, e."""
+    u_applied (previous tick, feedback part), u demanded (previous tick).  Writes u, F_hat, e.
+
+    ``u_fc`` (N, 6), ``h_fc``: the applied command forecast at t + (j + 1/2) h_fc from the
+    commands already sent (liva_fsw.core.thrust_response.tr_forecast); with them an i-PID axis
+    whose ``predict_s`` = H > 0 closes its feedback on the state predicted H ahead (the
+    module docstring, "Dead-time predictor")."""
     for i in range(6):
         Kp = G[G_KP, i]
         Ki = G[G_KI, i]
@@ -185,10 +202,29 @@ def control_law(dt, y, yd, ydd, wdd, ref, G, cstate, sat, int_limit, u_out, Fhat
         beta = G[G_BETA, i]
         a = G[G_A, i]
         mode = int(G[ROW_MODE, i])       # hybrid: 2-DOF on x, y, z (eq. 30-31), i-PID on angles (eq. 32)
-        e = ref[0, i] - y[i]             # e = y* - y (sign note in the module docstring)
+        H = G[G_PREDICT, i]
+        if H > 0.0 and mode >= 1 and u_fc is not None and h_fc > 0.0:
+            # the ultra-local model (25) run H ahead: y_ddot = F_hat + a u_applied(s), with F_hat
+            # held and u_applied(s) the thrust already on its way (a Smith predictor, model-free)
+            Fp = ydd[i] - a * wdd[i]
+            yp = y[i]
+            ydp = yd[i]
+            s = 0.0
+            for j in range(u_fc.shape[0]):
+                st = min(h_fc, H - s)
+                if st <= 0.0:
+                    break
+                acc = Fp + a * u_fc[j, i]
+                yp += ydp * st + 0.5 * acc * st * st
+                ydp += acc * st
+                s += st
+            e = ref[0, i] + ref[1, i] * s + 0.5 * ref[2, i] * s * s - yp
+            ed = ref[1, i] + ref[2, i] * s - ydp
+        else:
+            e = ref[0, i] - y[i]         # e = y* - y (sign note in the module docstring)
+            ed = ref[1, i] - yd[i]
         if i >= 3:
             e = wrap_angle(e)
-        ed = ref[1, i] - yd[i]
         # anti-windup: do not integrate further into a saturated direction
         if not (sat[i] > 0.5 and e * cstate[CS_U, i] > 0.0):
             cstate[CS_INT_E, i] += e * dt

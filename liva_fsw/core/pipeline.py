@@ -39,14 +39,14 @@ import numpy as np
 from numba import njit
 
 from liva_fsw.core.allocation import allocate_kernel
-from liva_fsw.core.controllers import CS_ROWS, CS_U, CS_U_APPLIED, Gains, control_law
+from liva_fsw.core.controllers import CS_ROWS, CS_U, CS_U_APPLIED, G_PREDICT, ROW_MODE, Gains, control_law
 from liva_fsw.core.estimator import (WH_U, est_eval, est_push, est_reset, new_state, new_sums, new_w_history,
                                      w_at, w_rebase, w_record)
 from liva_fsw.core.kinematics import body_to_eta_force_t, eta_to_body_force_t, nu_from_eta_dot_t
 from liva_fsw.core.constants import DOF_NAMES
 from liva_fsw.core.observer import current_feedforward_t, observer_gains, observer_step
 from liva_fsw.core.thrust_response import (TR_F, configure_thrust_response, new_thrust_response, tr_advance,
-                                          tr_push, tr_reset)
+                                          tr_forecast, tr_push, tr_reset)
 from liva_fsw.core.thruster import ThrusterGrid, grid_force_to_pwm, grid_pwm_to_force
 
 # -- the kernel state ------------------------------------------------------------------------
@@ -125,7 +125,10 @@ def _neutral(out, thr):
 _W_Y, _W_YD, _W_YDD, _W_WDD, _W_U, _W_FH, _W_E, _W_TAU, _W_SAT, _W_F, _W_FG = range(11)
 _W_OBS = 11                                       # 3 rows: the observer's new state
 _W_CS = _W_OBS + len(OBS_ROWS)                    # CS_ROWS rows: the controller's new state
-_W_ROWS = _W_CS + CS_ROWS
+_W_FC = _W_CS + CS_ROWS                            # N_FC rows: the thrust forecast (dead-time predictor)
+N_FC = 12                                         # forecast points over the longest predict_s
+_W_UFC = _W_FC + N_FC                             # N_FC rows: the same as applied commands u
+_W_ROWS = _W_UFC + N_FC
 
 
 @njit(cache=True, inline="always")
@@ -174,9 +177,28 @@ def tick_kernel(t, dt, ref, est, ctl, obs, alloc, thr, out, hold=False):
     u = w[_W_U]
     Fh = w[_W_FH]
     e = w[_W_E]
-    control_law(dt, y, yd, ydd, wdd, ref, ctl.G, cstate_new, out[R_SATURATED], ctl.int_limit,
-                u, Fh, e)                                                  # eq. (26)-(33)
     K_T = alloc.K_T
+    P = alloc.P
+    G = ctl.G
+    h_fc = 0.0
+    ufc = w[_W_UFC:_W_UFC + N_FC]
+    if tr_meta[0] != 0:
+        Hmax = 0.0
+        for i in range(6):
+            if G[ROW_MODE, i] >= 1.0 and G[G_PREDICT, i] > Hmax:
+                Hmax = G[G_PREDICT, i]
+        if Hmax > 0.0:
+            # the thrust already on its way over the next Hmax (controllers: dead-time predictor)
+            h_fc = Hmax / N_FC
+            fc = w[_W_FC:_W_FC + N_FC]
+            tr_advance(tr_x, tr_t, tr_f, tr_meta, t)
+            tr_forecast(tr_x, tr_t, tr_f, tr_meta, t, h_fc, fc)
+            tfp = out[R_TAU_FF]
+            tf0 = (tfp[0], tfp[1], tfp[2], tfp[3], tfp[4], tfp[5])
+            for j in range(N_FC):
+                _thrust_u(y, fc[j], P, K_T, tf0, ufc[j])
+    control_law(dt, y, yd, ydd, wdd, ref, G, cstate_new, out[R_SATURATED], ctl.int_limit,
+                u, Fh, e, ufc, h_fc)                                       # eq. (26)-(33)
     tau_eta = (K_T[0] * u[0], K_T[1] * u[1], K_T[2] * u[2], K_T[3] * u[3], K_T[4] * u[4], K_T[5] * u[5])  # K_T u, eq. (19), (23)
     tb6 = eta_to_body_force_t(y, tau_eta)
     tau_b = w[_W_TAU]
@@ -192,7 +214,6 @@ def tick_kernel(t, dt, ref, est, ctl, obs, alloc, thr, out, hold=False):
             and _finite_row(obs_new[2])):
         _neutral(out, thr)
         return False
-    P = alloc.P
     nthr = P.shape[1]                                # 6: P is square (eq. 21), the scratch rows fit
     F = w[_W_F]
     sat = w[_W_SAT]
@@ -216,7 +237,7 @@ def tick_kernel(t, dt, ref, est, ctl, obs, alloc, thr, out, hold=False):
             tr_push(tr_t, tr_f, tr_meta, t, F)                             # sent now
         tr_advance(tr_x, tr_t, tr_f, tr_meta, t)
         um = w[_W_FG]
-        _model_u(y, tr_x, P, K_T, tau_ff, um)
+        _thrust_u(y, tr_x[:, TR_F], P, K_T, tau_ff, um)
         w_record(wt, wh, wmeta, t, um)
     elif hold and wmeta[1] > 0:
         w_record(wt, wh, wmeta, t, wh[(wmeta[0] - 1) % wt.shape[0], WH_U])   # (reads the previous row, writes the next)
@@ -264,8 +285,8 @@ def _mv_rows(P, F):
 
 
 @njit(cache=True, inline="always")
-def _model_u(eta, tr_x, P, K_T, tau_ff, u_out):
-    """u = J^-T (P F - tau_ff) / K_T of the modelled thrust F (``tr_x[:, TR_F]``), into u_out."""
+def _thrust_u(eta, F, P, K_T, tau_ff, u_out):
+    """u = J^-T (P F - tau_ff) / K_T of the thrust F (the model's, ``tr_x[:, TR_F]``), into u_out."""
     a0 = 0.0
     a1 = 0.0
     a2 = 0.0
@@ -273,7 +294,7 @@ def _model_u(eta, tr_x, P, K_T, tau_ff, u_out):
     a4 = 0.0
     a5 = 0.0
     for j in range(P.shape[1]):
-        f = tr_x[j, TR_F]
+        f = F[j]
         a0 += P[0, j] * f
         a1 += P[1, j] * f
         a2 += P[2, j] * f
@@ -317,7 +338,7 @@ def _record_core(t, thrust_n, wt, wh, wmeta, tr_x, tr_t, tr_f, tr_meta, cstate, 
         tr_advance(tr_x, tr_t, tr_f, tr_meta, t)
         tff = out[R_TAU_FF]
         um = cstate[CS_U_APPLIED]
-        _model_u(out[R_ETA_HAT], tr_x, P, K_T, (tff[0], tff[1], tff[2], tff[3], tff[4], tff[5]), um)
+        _thrust_u(out[R_ETA_HAT], tr_x[:, TR_F], P, K_T, (tff[0], tff[1], tff[2], tff[3], tff[4], tff[5]), um)
         for i in range(6):
             wh[newest, WH_U, i] = um[i]
         return True

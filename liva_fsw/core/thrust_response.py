@@ -16,10 +16,12 @@ thrusters step`` fits):
     p_i(t)   = the thrust command sent at t - T_i           T_i = dead time + board latency
     F_i      -> p_i first order over each interval d:  F_i = p_i + (F_i - p_i) exp(-d / tau)
                 tau = tau_up,i while |F_i| grows toward p_i (same sign), tau_down,i otherwise
+                (a reversal: tau_down down to zero, then tau_up)
     |dF_i|  <= S_i d                                        (slew limit)
 
 advanced exactly between the switching times t_e + T_i of the delayed command (a command is
-piecewise constant between sends), and mapped to eta coordinates the way a sent command is
+piecewise constant between sends; the slew limit is applied per interval, exact while it does
+not bind, and the daemon advances every tick), and mapped to eta coordinates the way a sent command is
 (u = J^-T (P F - tau_ff) / K_T, liva_fsw.core.pipeline).  With ``on = 0`` (no dynamics: the
 paper's scenarios) nothing here runs and the history holds the command as sent.
 
@@ -85,24 +87,48 @@ def tr_reset(tr_x, tr_meta):
     tr_meta[1] = 0
 
 
+@njit(cache=True)
+def first_order_thrust(f, p, d, tau_up, tau_down, slew):
+    """The thrust after an interval d from f toward the command's thrust p: spin-down (tau_down)
+    while |f| falls, through zero, then spin-up (tau_up) while it grows, each exactly; the change
+    bounded by slew * d (exact while the slew limit does not bind, which takes a step above
+    slew * tau: 30 N with the defaults)."""
+    if d <= 0.0:
+        return f
+    f0 = f
+    if not (abs(p) > abs(f) and p * f >= 0.0):          # spinning down, or through zero
+        if tau_down <= 0.0:
+            f = 0.0 if p * f0 < 0.0 else p
+            rest = d if p * f0 < 0.0 else 0.0
+        elif p * f < 0.0:                                # the demand reversed: down to zero first
+            s0 = tau_down * math.log((f - p) / (-p))     # f + (f - p)(e^(-s/tau) - 1) = 0
+            if s0 >= d:
+                f = p + (f - p) * math.exp(-d / tau_down)
+                rest = 0.0
+            else:
+                f = 0.0
+                rest = d - s0
+        else:
+            f = p + (f - p) * math.exp(-d / tau_down)
+            rest = 0.0
+    else:
+        rest = d
+    if rest > 0.0:                                       # spinning up
+        f = p if tau_up <= 0.0 else p + (f - p) * math.exp(-rest / tau_up)
+    lim = slew * d
+    if f - f0 > lim:
+        f = f0 + lim
+    elif f0 - f > lim:
+        f = f0 - lim
+    return f
+
+
 @njit(cache=True, inline="always")
 def _first_order(tr_x, i, d):
-    """Thruster i's thrust over an interval d toward its (delayed) command, exactly."""
-    if d <= 0.0:
-        return
-    f = tr_x[i, TR_F]
-    p = tr_x[i, TR_TARGET]
-    if abs(p) > abs(f) and p * f >= 0.0:
-        tau = tr_x[i, TR_TAU_UP]                       # spinning up
-    else:
-        tau = tr_x[i, TR_TAU_DOWN]                     # spinning down, or through zero
-    fn = p if tau <= 0.0 else p + (f - p) * math.exp(-d / tau)
-    lim = tr_x[i, TR_SLEW] * d
-    if fn - f > lim:
-        fn = f + lim
-    elif f - fn > lim:
-        fn = f - lim
-    tr_x[i, TR_F] = fn
+    """Thruster i's thrust over an interval d toward its (delayed) command."""
+    if d > 0.0:
+        tr_x[i, TR_F] = first_order_thrust(tr_x[i, TR_F], tr_x[i, TR_TARGET], d, tr_x[i, TR_TAU_UP],
+                                           tr_x[i, TR_TAU_DOWN], tr_x[i, TR_SLEW])
 
 
 @njit(cache=True)
@@ -159,3 +185,46 @@ def tr_advance(tr_x, tr_t, tr_f, tr_meta, t):
         _first_order(tr_x, i, t - T)
         tr_x[i, TR_T] = t
         tr_meta[2 + i] = k
+
+
+@njit(cache=True)
+def tr_forecast(tr_x, tr_t, tr_f, tr_meta, t, h, out):
+    """The thrust each thruster will make at t + (j + 1/2) h, j = 0 .. out.shape[0] - 1, from the
+    commands already sent (none after them: the forecast of what the next command cannot change
+    before its dead time), into ``out`` (N, n).  The state is not changed; call after
+    :func:`tr_advance` to t."""
+    M = tr_t.shape[0]
+    cnt = tr_meta[1]
+    N = out.shape[0]
+    for i in range(tr_x.shape[0]):
+        f = tr_x[i, TR_F]
+        p = tr_x[i, TR_TARGET]
+        T = tr_x[i, TR_T]
+        if T != T:
+            T = t
+        k = tr_meta[2 + i]
+        if cnt - k > M:
+            k = cnt - M
+        dead = tr_x[i, TR_DEAD]
+        tau_up = tr_x[i, TR_TAU_UP]
+        tau_dn = tr_x[i, TR_TAU_DOWN]
+        slew = tr_x[i, TR_SLEW]
+        for j in range(N):
+            tj = t + (j + 0.5) * h
+            while True:
+                ts = tj
+                nxt = False
+                if k < cnt:
+                    tsw = tr_t[k % M] + dead
+                    if tsw <= tj:
+                        ts = tsw
+                        nxt = True
+                d = ts - T
+                if d > 0.0:
+                    f = first_order_thrust(f, p, d, tau_up, tau_dn, slew)
+                    T = ts
+                if not nxt:
+                    break
+                p = tr_f[k % M, i]
+                k += 1
+            out[j, i] = f

@@ -103,6 +103,37 @@ def _paced_step(pipe, ref, rng, n: int) -> dict:
             "max_us": round(float(ts.max()), 1)}
 
 
+def _vehicle_step(v, ref, rng, n: int) -> dict:
+    """The daemon's step on the vehicle: the vehicle gains with the thrusters' model behind F_hat
+    and the dead-time predictor (liva_fsw.core.thrust_response), PWM recorded at 50 Hz."""
+    from liva_fsw.core.controllers import load_gains
+    from liva_fsw.core.pipeline import ControlPipeline
+    g = load_gains("hybrid", scenario="vehicle")
+    for ax in ("x", "y", "z", "phi", "theta", "psi"):
+        if g.get(ax, "predict_s") == 0.0:
+            g.set(ax, predict_s=0.114)
+    pipe = ControlPipeline(v, g, "hybrid", 1e-3)
+    pipe.set_thrust_model(v.thrusters.dynamics, 0.004)
+    ts = np.empty(n)
+    for k in range(n + 2000):
+        t = k * 1e-3
+        r = ref.eval(t)
+        eta = r[0] + rng.normal(0, 0.01, 6)
+        att, pos = eta[3:].copy(), eta[:3].copy()
+        t0 = time.perf_counter()
+        o = pipe.step(t, 1e-3, r, t, att, t, pos)
+        if k % 20 == 0:
+            pipe.record_applied_pwm(t, o.pwm_us)
+        t1 = time.perf_counter()
+        if k >= 2000:
+            ts[k - 2000] = t1 - t0
+    ts *= 1e6
+    return {"ticks": n, "what": "ControlPipeline.step (+ record_applied_pwm every 20th), vehicle gains, "
+                                "thrust model and predictor on",
+            "median_us": round(float(np.median(ts)), 2), "p99_us": round(float(np.percentile(ts, 99)), 2),
+            "max_us": round(float(ts.max()), 1)}
+
+
 def bench_tick(args) -> dict:
     """One control tick called from Python the way the daemon calls it: push the newest samples,
     estimate, six SISO laws, observer, allocation, PWM map."""
@@ -154,6 +185,7 @@ def bench_tick(args) -> dict:
                                           "max_us": round(float(ts.max()), 1)}
             if kind == "hybrid":
                 out["hybrid_daemon_step_paced_1kHz"] = _paced_step(pipe, ref, rng, 2000 if args.quick else 5000)
+    out["hybrid_vehicle_daemon_step"] = _vehicle_step(v, ref, rng, 5000 if args.quick else 30000)
     out["machine"] = _machine()
     return out
 

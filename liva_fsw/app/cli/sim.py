@@ -35,6 +35,9 @@ def register(sub) -> None:
     p.add_argument("--duration", type=bounded("--duration", 0.0, 86400.0, lo_open=True, unit="s"), default=None, help="simulated seconds (default: the scenario's, 100)")
     p.add_argument("--gains", action="append", default=[], metavar="[KIND=]FILE",
                    help="gains file (for one controller: FILE, or KIND=FILE; repeatable)")
+    p.add_argument("--thrust-model", choices=("on", "off"), default=None,
+                   help="F_hat's model of the thrusters' dynamics in the scenarios whose thrusters lag "
+                        "(default: on; off: F_hat takes the command for the thrust, the paper's assumption)")
     p.add_argument("--vehicle", default=None, help="vehicle file (default: the shipped LIVA)")
     p.add_argument("--current-feedforward", choices=("on", "off"), default=None,
                    help="use the current observer's estimate as feed-forward (default: the gains file's)")
@@ -283,7 +286,9 @@ def _run_seeds(args, scenarios, controllers, gmap, paper) -> int:
             for sd in seeds:
                 specs.append(engine.run_spec(scenario=(name, text), controller=c, gains_toml=gt, seed=sd,
                                              duration_s=args.duration, reference=args.trajectory,
-                                             vehicle=args.vehicle, tag=(name, c)))
+                                             vehicle=args.vehicle, tag=(name, c),
+                                             thrust_model=None if args.thrust_model is None
+                                             else args.thrust_model == "on"))
 
     def progress(done, total, el):
         if not args.quiet:
@@ -349,6 +354,8 @@ def run(args) -> int:
         sc = load_scenario(sname)
         if args.trajectory:
             sc = sc.with_(reference=args.trajectory)
+        if args.thrust_model is not None:
+            sc = sc.with_(thrust_model=args.thrust_model == "on")
         res, runs = {}, {}
         for c in controllers:
             g = load_gains(c, gmap.get(c), scenario=scenario_gains(sc))

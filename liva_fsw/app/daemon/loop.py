@@ -113,7 +113,12 @@ class Daemon:
         self.cfg = cfg
         self.quiet = quiet
         self.vehicle = load_vehicle(cfg.vehicle_file)
-        self.gains = load_gains(cfg.controller, cfg.gains_file)
+        self.backend = backend if backend is not None else Backend()
+        # thrusters that lag their command (real ones; a simulated vehicle scenario's): F_hat
+        # carries their dynamics, and the shipped gains are the set tuned through that path
+        tm = cfg.thrust_model
+        self.thrust_lag = tm == "calibration" or (tm == "auto" and self.backend.thrusters_have_dynamics())
+        self.gains = load_gains(cfg.controller, cfg.gains_file, scenario="vehicle" if self.thrust_lag else "tracking")
         self.flying_gains = copy.deepcopy(self.gains)   # set_gains moves within a factor of these
         self.pipe = ControlPipeline(self.vehicle, self.gains, cfg.controller, cfg.dt)
         # dt cap: a late tick integrates at most this much (the observer's explicit Euler step and
@@ -127,11 +132,9 @@ class Daemon:
         self.failsafes = FailsafeMonitor.from_configs(cfg.failsafes)
         self.stats = LoopStats(self.period, record=record_timing)
         self.mission_duration = duration_s if duration_s is not None else cfg.mission.duration_s
-        self.backend = backend if backend is not None else Backend()
         check_clock(cfg)            # a fast simulated clock cannot drive a real device: refused here
         self.backend.setup(self.vehicle, mission_duration_s=self.mission_duration)
-        tm = cfg.thrust_model
-        if tm == "calibration" or (tm == "auto" and self.backend.thrusters_have_dynamics()):
+        if self.thrust_lag:
             self.pipe.set_thrust_model(self.vehicle.thrusters.dynamics, cfg.thrust_model_latency_s)
         self.clock = clock_for(self.backend, spin_s=cfg.spin_us * 1e-6)
         self.attitude = self.backend.make_driver("attitude", cfg.attitude.name, cfg.attitude.options)
