@@ -46,7 +46,7 @@ from liva_fsw.core.kinematics import body_to_eta_force_t, eta_to_body_force_t, n
 from liva_fsw.core.constants import DOF_NAMES
 from liva_fsw.core.observer import current_feedforward_t, observer_gains, observer_step
 from liva_fsw.core.thrust_response import (TR_F, configure_thrust_response, new_thrust_response, tr_advance,
-                                          tr_forecast, tr_push, tr_reset)
+                                          tr_forecast, tr_push)
 from liva_fsw.core.thruster import ThrusterGrid, grid_force_to_pwm, grid_pwm_to_force
 
 # -- the kernel state ------------------------------------------------------------------------
@@ -514,7 +514,7 @@ class ControlPipeline:
     def reset(self, t: float | None = None, eta_meas=None) -> None:
         est_reset(self.est.meta, self.est.es)
         self.est.wmeta[:] = 0
-        tr_reset(self.est.tr_x, self.est.tr_meta)
+        # (the thrust model is not reset: it follows the thrusters, which keep what was sent)
         self.cstate[:] = 0.0
         self.observer.obs[:] = 0.0
         self.out[:] = 0.0
