@@ -109,8 +109,18 @@ def test_file_size_limit_subprocess_exits_cleanly_with_metrics(tmp_path):
         resource.setrlimit(resource.RLIMIT_FSIZE, (250_000, 250_000))
 
     log = tmp_path / "flight.mcap"
-    r = subprocess.run([BIN, "run", "--sim", "--duration", "8", "--no-telemetry", "--no-live", "--log", str(log),
-                        "--json"], capture_output=True, text=True, timeout=300, preexec_fn=limit)
+    # chunks closed every 0.05 s of wall time: on the fast clock a chunk's size grows with the
+    # loop's speed, and at the shipped 0.5 s the first one alone can pass the 250 kB limit on a
+    # fast loop (nothing before the cut to recover, whatever the reader does)
+    from liva_fsw.core.config import data_path
+    cfg_text = Path(data_path("daemon_sim.toml")).read_text().replace(
+        "flush_interval_s = 0.5 ", "flush_interval_s = 0.05")
+    assert "flush_interval_s = 0.05" in cfg_text
+    cfg_file = tmp_path / "daemon.toml"
+    cfg_file.write_text(cfg_text)
+    r = subprocess.run([BIN, "run", "--sim", "--config", str(cfg_file), "--duration", "8", "--no-telemetry",
+                        "--no-live", "--log", str(log), "--json"],
+                       capture_output=True, text=True, timeout=300, preexec_fn=limit)
     assert r.returncode == 0, r.stderr
     met = json.loads(r.stdout)
     assert met["neutral_confirmed"] is True and met["stop_reason"] == "mission complete"

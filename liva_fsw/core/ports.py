@@ -83,6 +83,9 @@ class PositionFix:
     quality: dict = field(default_factory=dict)   # markers used, reprojection error, ...
 
 
+_F64 = np.dtype(np.float64)
+
+
 @dataclass(frozen=True)
 class SentCommand:
     """A PWM vector that really went out toward the thrusters (the applied command that F_hat,
@@ -204,6 +207,9 @@ class ThrusterOutput(Driver):
         if not (np.all(self.pwm_min < self.pwm_neutral) and np.all(self.pwm_neutral < self.pwm_max)):
             s.fail("pwm_neutral_us", self.pwm_neutral.tolist(),
                    f"between pwm_min_us {self.pwm_min.tolist()} and pwm_max_us {self.pwm_max.tolist()} on every channel")
+        for a in (self.pwm_min, self.pwm_neutral, self.pwm_max):
+            a.setflags(write=False)      # fixed for the driver's life (sanitize keeps them as lists)
+        self._bounds: tuple | None = None
         self.rejected_non_finite = 0
         self.clamped = 0
         self.last_commanded: np.ndarray = self.pwm_neutral.copy()
@@ -223,29 +229,44 @@ class ThrusterOutput(Driver):
     def sanitize(self, pwm_us) -> np.ndarray:
         """Finite, clamped copy of ``pwm_us``: a non-finite channel becomes neutral (counted),
         an out-of-range one is clamped (counted)."""
-        arr = np.array(pwm_us, dtype=float).reshape(-1)
-        if arr.shape != (self.n_channels,):
+        if type(pwm_us) is np.ndarray and pwm_us.dtype is _F64 and pwm_us.ndim == 1:
+            arr = pwm_us.copy()                  # (the caller's array is never changed)
+        else:
+            arr = np.array(pwm_us, dtype=float).reshape(-1)
+        vals = arr.tolist()                      # Python floats
+        if len(vals) != self.n_channels:
             raise ValueError(f"expected {self.n_channels} PWM values, got shape {np.shape(pwm_us)}")
-        # per channel on Python floats: for a handful of channels several times cheaper than
-        # numpy's isfinite/clip/any chain (this runs at the ESC rate on the loop's thread)
-        vals = arr.tolist()
-        lo, neutral, hi = self.pwm_min.tolist(), self.pwm_neutral.tolist(), self.pwm_max.tolist()
+        # on Python floats: for a handful of channels several times cheaper than numpy's
+        # isfinite/clip/any chain (this runs at the ESC rate on the loop's thread).  The bounds as
+        # Python lists are kept (the arrays are read-only; rebuilt if one is replaced).
+        bounds = self._bounds
+        if bounds is None or bounds[0] is not self.pwm_min or bounds[1] is not self.pwm_neutral \
+                or bounds[2] is not self.pwm_max:
+            lo, hi = self.pwm_min.tolist(), self.pwm_max.tolist()
+            bounds = self._bounds = (self.pwm_min, self.pwm_neutral, self.pwm_max, lo,
+                                     self.pwm_neutral.tolist(), hi, max(lo), min(hi))
+        # the common case: every channel finite (a NaN or an inf anywhere makes the sum so; a sum
+        # that overflows takes the channel-by-channel path below) and inside the band every
+        # channel allows [max(pwm_min), min(pwm_max)]: nothing to change
+        if math.isfinite(sum(vals)) and bounds[6] <= min(vals) and max(vals) <= bounds[7]:
+            return arr
+        lo, neutral, hi = bounds[3], bounds[4], bounds[5]
         bad = 0
         clamped = False
-        for i, v in enumerate(vals):
+        for i in range(len(vals)):
+            v = vals[i]
             if not math.isfinite(v):
                 bad += 1
-                v = neutral[i]
+                v = vals[i] = neutral[i]
             if v < lo[i]:
-                v, clamped = lo[i], True
+                vals[i], clamped = lo[i], True
             elif v > hi[i]:
-                v, clamped = hi[i], True
-            vals[i] = v
+                vals[i], clamped = hi[i], True
         if bad:
             self.rejected_non_finite += bad
         if clamped:
             self.clamped += 1
-        return np.array(vals)
+        return np.array(vals, dtype=float)
 
     def command(self, pwm_us) -> np.ndarray:
         """Hand a PWM vector to the board (non-blocking); returns the sanitized vector handed on."""
@@ -265,7 +286,7 @@ class ThrusterOutput(Driver):
         with self._sent_lock:
             seq = 1 if self._sent is None else self._sent.seq + 1
             self._sent = SentCommand(seq, self.clock() if t is None else float(t),
-                                     np.array(pwm_us, dtype=float))
+                                     np.array(pwm_us, dtype=float))     # its own copy: nobody edits it
 
     def neutral(self) -> np.ndarray:
         return self.command(self.pwm_neutral)

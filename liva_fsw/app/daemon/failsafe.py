@@ -58,6 +58,18 @@ class Snapshot:
     holding: bool = False           # holding a point: armed, or abort "hold"
 
 
+class TickSnapshot:
+    """The daemon's :class:`Snapshot`, one object filled in place at every tick (the frozen
+    dataclass costs a few microseconds to build, at 1 kHz); the same fields, the same meaning.
+    The failsafes only read it during :meth:`FailsafeMonitor.update`, and keep nothing of it."""
+
+    __slots__ = tuple(Snapshot.__dataclass_fields__)
+
+    def __init__(self, **kw):
+        for name, f in Snapshot.__dataclass_fields__.items():
+            setattr(self, name, kw.get(name, f.default))
+
+
 @dataclass(frozen=True)
 class FailsafeConfig:
     name: str
@@ -185,7 +197,11 @@ class Failsafe:
         c = self.cfg
         if not c.enabled:
             return None
-        why = self.check(s, c)
+        return self.seen(s, self.check(s, c))
+
+    def seen(self, s: Snapshot, why: str | None) -> Event | None:
+        """The common logic on the check's verdict ``why`` (None: healthy) for snapshot ``s``."""
+        c = self.cfg
         if why is None:
             self.bad_since = None
             self.reason = ""
@@ -221,9 +237,19 @@ class FailsafeMonitor:
         return cls([Failsafe(configs[n], HAZARDS[n]) for n in HAZARDS if n in configs])
 
     def update(self, s: Snapshot) -> list[Event]:
+        """Every enabled failsafe on ``s`` (the same logic as :meth:`Failsafe.update`, with the
+        healthy-and-quiet case, nearly every tick, short-cut: nothing to clear, nothing to say)."""
         out = []
         for fs in self.failsafes:
-            ev = fs.update(s)
+            c = fs.cfg
+            if not c.enabled:
+                continue
+            why = fs.check(s, c)
+            if why is None and fs.bad_since is None and not fs.active:
+                if fs.reason:
+                    fs.reason = ""
+                continue
+            ev = fs.seen(s, why)
             if ev is not None:
                 out.append(ev)
         return out

@@ -54,8 +54,8 @@ from liva_fsw.app.daemon import commands, mission, snapshot
 from liva_fsw.app.daemon.clock import check_clock, clock_for, new_event_loop, realtime_setup
 from liva_fsw.app.daemon.commands import CommandError, CommandIntake
 from liva_fsw.app.daemon.config import DaemonConfig
-from liva_fsw.app.daemon.failsafe import FailsafeMonitor, Snapshot, stronger
-from liva_fsw.app.daemon.output import Output
+from liva_fsw.app.daemon.failsafe import FailsafeMonitor, TickSnapshot, stronger
+from liva_fsw.app.daemon.output import LINK_CHECK_PERIOD_S, Output
 from liva_fsw.app.daemon.sdnotify import Notifier, watchdog_interval
 from liva_fsw.app.daemon.state import Mode, StateMachine, TransitionError
 from liva_fsw.app.daemon.stats import LoopStats
@@ -68,6 +68,7 @@ EXIT_NOT_NEUTRAL = 3
 
 
 _FLYING = (Mode.MISSION, Mode.ARMED, Mode.ABORT)
+_BOOT, _ARMED, _MISSION, _ABORT = Mode.BOOT, Mode.ARMED, Mode.MISSION, Mode.ABORT
 
 
 @dataclass
@@ -77,16 +78,12 @@ class _LoopState:
     last_start: float | None = None
 
 
-def _f3(v) -> np.ndarray:
-    """A sample as the kernels take it: a C-contiguous float64 (3,) array (no copy when it is one)."""
-    if type(v) is np.ndarray and v.dtype == np.float64 and v.shape == (3,) and v.flags.c_contiguous:
-        return v
-    return np.ascontiguousarray(v, dtype=np.float64).reshape(3)
+_F64 = np.dtype(np.float64)
 
 
 def _ref66(r) -> np.ndarray:
     """The reference as the kernels take it: a C-contiguous float64 (3, 6) array."""
-    if type(r) is np.ndarray and r.dtype == np.float64 and r.shape == (3, 6) and r.flags.c_contiguous:
+    if type(r) is np.ndarray and r.dtype is _F64 and r.shape == (3, 6) and r.flags.c_contiguous:
         return r
     a = np.ascontiguousarray(r, dtype=np.float64)
     if a.shape != (3, 6):
@@ -94,9 +91,16 @@ def _ref66(r) -> np.ndarray:
     return a
 
 
-def _finite3(v) -> bool:
+
+def _sample3(v) -> np.ndarray | None:
+    """A sensor's 3-vector as the kernels take it (a C-contiguous float64 (3,) array, no copy when
+    it is one), or None when any of its numbers is not finite (it must not reach the estimator)."""
+    if not (type(v) is np.ndarray and v.dtype is _F64 and v.shape == (3,) and v.flags.c_contiguous):
+        v = np.ascontiguousarray(v, dtype=np.float64).reshape(3)
     a, b, c = v.tolist()
-    return math.isfinite(a) and math.isfinite(b) and math.isfinite(c)
+    if math.isfinite(a) and math.isfinite(b) and math.isfinite(c):
+        return v
+    return None
 
 
 class Daemon:
@@ -107,7 +111,7 @@ class Daemon:
                  log_path: str | Path | None = None, notifier: Notifier | None = None,
                  record_timing: bool = False, duration_s: float | None = None, quiet: bool = False):
         from liva_fsw.core.controllers import load_gains
-        from liva_fsw.core.pipeline import ControlPipeline
+        from liva_fsw.core.pipeline import R_ETA_HAT, ControlPipeline
         from liva_fsw.core.vehicle import load_vehicle
 
         self.cfg = cfg
@@ -125,6 +129,9 @@ class Daemon:
         self.notifier = notifier if notifier is not None else Notifier()
         self.sm = StateMachine()
         self.failsafes = FailsafeMonitor.from_configs(cfg.failsafes)
+        self._snap = TickSnapshot(t=0.0, mode="boot", imu_age_s=math.inf, pos_age_s=math.inf, link_ok=True)
+        self._eta_true = None                   # the backend's truth at the last tick (tick -> log)
+        self._row_eta_hat = R_ETA_HAT           # TickOutput.rows' eta_hat row
         self.stats = LoopStats(self.period, record=record_timing)
         self.mission_duration = duration_s if duration_s is not None else cfg.mission.duration_s
         self.backend = backend if backend is not None else Backend()
@@ -314,6 +321,8 @@ class Daemon:
         """The one place where the control thread runs what other threads handed it (operator
         commands): between ticks, in order, each to completion."""
         calls = self._ctl_calls
+        if calls.empty():                         # nearly every tick: no exception raised and caught
+            return
         while True:
             try:
                 fut, fn = calls.get_nowait()
@@ -447,35 +456,43 @@ class Daemon:
         att_y = pos_y = hold_y = None
         if att is not None and att.t != self._att_t:
             self._att_t = att.t
-            if _finite3(att.euler):
-                att_t, att_y = att.t, _f3(att.euler)
-                self.eta_meas[3:] = att_y
+            y = _sample3(att.euler)
+            if y is not None:
+                att_t, att_y = att.t, y
+                self.eta_meas[3:] = y
             else:
                 finite_ok, detail = False, "IMU sample"
         if pos is not None and pos.t != self._pos_t:
             self._pos_t = pos.t
-            if _finite3(pos.xyz):
-                pos_t, pos_y = pos.t, _f3(pos.xyz)
-                self.eta_meas[:3] = pos_y
+            y = _sample3(pos.xyz)
+            if y is not None:
+                pos_t, pos_y = pos.t, y
+                self.eta_meas[:3] = y
             else:
                 finite_ok, detail = False, "position fix"
         mode = self.sm.mode
-        action = self.action if mode == Mode.ABORT else None
+        abort = mode is _ABORT
+        action = self.action if abort else None
+        holding_action = action == "hold" or action == "surface"
         # "hold with the sensors left": no position -> keep the estimator alive at the held
         # position and take the position axes out of the wrench (attitude-only hold)
         pos_stale = pos_age > self._stale_pos_s
         imu_stale = imu_age > self._stale_imu_s
-        if action in ("hold", "surface") and pos_stale and self.hold_ref is not None:
+        if holding_action and pos_stale and self.hold_ref is not None:
             hold_t, hold_y = now, np.ascontiguousarray(self.hold_ref[0, :3], dtype=float)
-        ref = _ref66(self.reference_at(now))
+        if mode is _MISSION and self.ref_obj is not None:      # reference_at(now), its common case inline
+            ref = _ref66(self.ref_obj.eval(now - self.t_mission0))
+        else:
+            ref = _ref66(self.reference_at(now))
         # one compiled call: the pushes, then the tick; what went out is recorded by self.out
         out = self.pipe.step(now, dt, ref, att_t, att_y, pos_t, pos_y, hold_t, hold_y, hold=True)
+        ok = out.ok
         # (not while the estimator refills its window after a re-initialisation: no samples yet is
         # not a non-finite number)
-        if not out.ok and mode != Mode.BOOT and self.stats.ticks > 50 and now - self._last_reinit > self._fail_grace:
+        if not ok and mode is not _BOOT and self.stats.ticks > 50 and now - self._last_reinit > self._fail_grace:
             finite_ok, detail = False, detail or "pipeline (estimate/control/allocation)"
         # a pipeline that keeps failing on fresh samples (a state gone non-finite) starts afresh
-        if out.ok or imu_stale or pos_stale:
+        if ok or imu_stale or pos_stale:
             self._fail_since = None
         elif self._fail_since is None:
             self._fail_since = now
@@ -484,12 +501,12 @@ class Daemon:
         self.last_out = out
         self.last_ref = ref
         # decide the PWM
-        live = mode in (Mode.ARMED, Mode.MISSION) or (mode == Mode.ABORT and action in ("hold", "surface"))
+        live = mode is _ARMED or mode is _MISSION or (abort and holding_action)
         pwm = self.neutral
-        if live and out.ok:
-            if action in ("hold", "surface") and (imu_stale or (action == "surface" and pos_stale)):
+        if live and ok:
+            if holding_action and (imu_stale or (action == "surface" and pos_stale)):
                 pwm = self.neutral          # not enough sensors left for the action
-            elif action in ("hold", "surface") and pos_stale:
+            elif holding_action and pos_stale:
                 tau = out.tau_c.copy()
                 tau[:3] = 0.0
                 F, _sat = self.vehicle.allocator.allocate(tau)
@@ -500,35 +517,53 @@ class Daemon:
             pwm = self.neutral
             finite_ok, detail = False, "PWM"
         self.last_pwm = pwm
-        if self.out.due(now):
-            self.out.send(now, pwm)
+        o = self.out
+        if now >= o.next_esc - 1e-9:                 # o.due(now)
+            o.send(now, pwm)
         else:
-            self.out.record_sent(now)
-        self.out.check_link(now)
-        # failsafes
-        if out.ok:
+            o.record_sent(now)
+        if now - o._last_link_check >= LINK_CHECK_PERIOD_S:
+            o.check_link(now)
+        # failsafes, on the one snapshot filled in place (failsafe.TickSnapshot)
+        if ok:
             ex, ey, ez, ep, et, es = out.e.tolist()
             e_pos = math.sqrt(ex * ex + ey * ey + ez * ez)
             e_att = max(abs(ep), abs(et), abs(es))
+            depth = out.rows.item(self._row_eta_hat, 2)   # out.eta_hat[2], without the view
         else:
             e_pos = e_att = 0.0
-        t_m = (now - self.t_mission0) if (mode == Mode.MISSION and self.t_mission0 is not None) else 0.0
-        t_m = max(t_m, 0.0)
-        snap = Snapshot(t=now, mode=mode.value, imu_age_s=imu_age, pos_age_s=pos_age,
-                        link_ok=self.out.link_ok, link_detail=self.out.link_detail, finite_ok=finite_ok,
-                        finite_detail=detail, pos_error_m=e_pos, att_error_rad=e_att,
-                        depth_m=float(out.eta_hat[2]) if out.ok else float(self.eta_meas[2]) if np.isfinite(self.eta_meas[2]) else 0.0,
-                        mission_elapsed_s=t_m,
-                        mission_limit_s=self.mission_limit, loop_gap_s=self._loop_gap,
-                        holding=mode == Mode.ARMED or (mode == Mode.ABORT and action == "hold"))
-        for ev in self.failsafes.update(snap):
+            depth = self.eta_meas[2].item()
+            if not math.isfinite(depth):
+                depth = 0.0
+        t_m = (now - self.t_mission0) if (mode is _MISSION and self.t_mission0 is not None) else 0.0
+        if t_m < 0.0:
+            t_m = 0.0
+        snap = self._snap
+        snap.t = now
+        snap.mode = mode._value_
+        snap.imu_age_s = imu_age
+        snap.pos_age_s = pos_age
+        snap.link_ok = o.link_ok
+        snap.link_detail = o.link_detail
+        snap.finite_ok = finite_ok
+        snap.finite_detail = detail
+        snap.pos_error_m = e_pos
+        snap.att_error_rad = e_att
+        snap.depth_m = depth
+        snap.mission_elapsed_s = t_m
+        snap.mission_limit_s = self.mission_limit
+        snap.loop_gap_s = self._loop_gap
+        snap.holding = mode is _ARMED or (abort and action == "hold")
+        events = self.failsafes.update(snap)
+        for ev in events:
             self.note(f"failsafe {ev.name} {ev.kind}: {ev.reason}" + (f" -> {ev.action}" if ev.kind == "triggered" else ""),
                       level="warning" if ev.kind != "resolved" else "info", kind="failsafe",
                       name=ev.name, event=ev.kind, action=ev.action)
             if ev.kind == "triggered" and ev.action != "warn" and self.sm.mode in (Mode.ARMED, Mode.MISSION, Mode.ABORT):
                 self._enter_abort(now, ev.action, f"failsafe {ev.name}: {ev.reason}")
+        mode_now = self.sm.mode
         # mission end
-        if (self.sm.mode == Mode.MISSION and t_m >= self.mission_duration_active - 1e-9
+        if (mode_now is _MISSION and t_m >= self.mission_duration_active - 1e-9
                 and mission.mission_done(self.mission_kind, self.ref_obj, self.mission_duration_active, out,
                                          self.cfg.mission.accept_radius_m)):
             self.mission_status = "complete"
@@ -538,13 +573,15 @@ class Daemon:
             self.backend.mission_ended(now)
             if self.cfg.sim is not None and self.cfg.sim.exit_when_done:
                 self.request_stop("mission complete")
-        self.t_mission_now = t_m if self.sm.mode == Mode.MISSION else -1.0
+            mode_now = self.sm.mode
+        self.t_mission_now = t_m if mode_now is _MISSION else -1.0
+        # the truth once a tick (the metrics and the log record both take it)
+        self._eta_true = eta_true = self.backend.true_eta()
         mm = self.mission_metrics
         if mm is not None and not mm.final:
-            if mode == Mode.MISSION and self.sm.mode == Mode.MISSION:    # the ticks the log marks as mission
-                eta_true = self.backend.true_eta() if mm.truth else None
-                mm.add(t_m, eta_true if eta_true is not None else out.eta_hat, ref[0], out.thrust_n)
-            if self.sm.mode != Mode.MISSION:       # the mission ended at this tick
+            if mode is _MISSION and mode_now is _MISSION:    # the ticks the log marks as mission
+                mm.add(t_m, eta_true if (mm.truth and eta_true is not None) else out.eta_hat, ref[0], out.thrust_n)
+            if mode_now is not _MISSION:       # the mission ended at this tick
                 mm.end(self.mission_status == "complete")
                 if self.log is not None:
                     self.log.metrics(now, mm)
@@ -670,10 +707,10 @@ class Daemon:
     def _log_tick(self, now: float, dt: float, compute: float, late: float) -> None:
         """The tick record to the flight log's writer thread (a non-blocking hand-off)."""
         if self.log is not None:              # the log/live hand-off: a tuple on a deque (recorder.T_*)
-            self.log.tick((now, self.t_mission_now, self.sm.mode.value, self.action or "", self.eta_meas.copy(),
+            self.log.tick((now, self.t_mission_now, self.sm.mode._value_, self.action or "", self.eta_meas.copy(),
                            self.last_out, self.last_ref, self.last_pwm, self.thrusters.output(),
                            now - self._att_t, now - self._pos_t, compute, max(0.0, late),
-                           self.backend.true_eta(), self.stats.skipped, self.stats.overruns))
+                           self._eta_true, self.stats.skipped, self.stats.overruns))
 
     def _notify(self, compute: float) -> None:
         """Watchdog: only from here, only while healthy ticking (no overrun); STATUS= lines."""
