@@ -157,6 +157,7 @@ class Telemetry:
         self._mail: dict | None = None
         self._events: list[dict] = []
         self._cv = threading.Condition()
+        self.gate = None                     # set by the daemon before it ticks (app/daemon/gate.py)
         self._stop = False
         self._replies: collections.deque = collections.deque()
         self._reply_cv = threading.Condition()
@@ -231,6 +232,11 @@ class Telemetry:
             self._mail = snapshot
             self._cv.notify()
 
+    def offer_later(self, build) -> None:
+        """Hand the newest snapshot as a function that builds it (``build() -> dict``), called on
+        the publisher thread: the daemon's loop only takes the tick's values (daemon/snapshot.py)."""
+        self.offer(build)
+
     def event(self, ev: dict) -> None:
         with self._cv:
             self._events.append(ev)
@@ -244,12 +250,19 @@ class Telemetry:
                 mail, self._mail = self._mail, None
                 events, self._events = self._events, []
                 stop = self._stop
+            gate = self.gate                # the daemon's DeadlineGate (app/daemon/gate.py), or None
             try:
                 for ev in events:
+                    if gate is not None:
+                        gate.wait()
                     self._pubs["event"].put(dumps(ev))
                     self.published += 1
+                if callable(mail):
+                    mail = mail()
                 if mail:
                     for name, msg in mail.items():
+                        if gate is not None:    # off the GIL across the control loop's deadlines
+                            gate.wait()
                         self._pubs[name].put(dumps(msg))
                         self.published += 1
             except Exception:

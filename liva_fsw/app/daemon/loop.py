@@ -54,6 +54,7 @@ from liva_fsw.app.daemon import commands, mission, snapshot
 from liva_fsw.app.daemon.clock import check_clock, clock_for, new_event_loop, realtime_setup
 from liva_fsw.app.daemon.commands import CommandError, CommandIntake
 from liva_fsw.app.daemon.config import DaemonConfig
+from liva_fsw.app.daemon.gate import DeadlineGate
 from liva_fsw.app.daemon.failsafe import FailsafeMonitor, TickSnapshot, stronger
 from liva_fsw.app.daemon.output import LINK_CHECK_PERIOD_S, Output
 from liva_fsw.app.daemon.sdnotify import Notifier, watchdog_interval
@@ -131,6 +132,8 @@ class Daemon:
         self.failsafes = FailsafeMonitor.from_configs(cfg.failsafes)
         self._snap = TickSnapshot(t=0.0, mode="boot", imu_age_s=math.inf, pos_age_s=math.inf, link_ok=True)
         self._eta_true = None                   # the backend's truth at the last tick (tick -> log)
+        # the other Python threads (log, telemetry) keep off the GIL across the deadlines (gate.py)
+        self.gate = DeadlineGate(guard_s=cfg.gil_gate_us * 1e-6) if cfg.gil_gate_us > 0 else None
         self._row_eta_hat = R_ETA_HAT           # TickOutput.rows' eta_hat row
         self.stats = LoopStats(self.period, record=record_timing)
         self.mission_duration = duration_s if duration_s is not None else cfg.mission.duration_s
@@ -605,14 +608,22 @@ class Daemon:
             if gc_off:
                 gc.disable()                      # frozen start-up objects; young ones collected below
             next_gc = time.monotonic() + 1.0
+            gate, now, mono = self.gate, self.clock.now, time.monotonic
             try:
                 while not stop.is_set():
                     wait(st.t_next, fast=fast_clock and self.sm.mode in flying)
+                    if gate is not None:
+                        gate.in_pass = True
                     self._loop_step(st)
+                    if gate is not None:          # the next deadline, on CLOCK_MONOTONIC, for the others
+                        gate.set_next(mono() + (st.t_next - now()))
+                        gate.in_pass = False
                     if gc_off and time.monotonic() >= next_gc:
                         gc.collect(0)             # the young generation, once a second, between ticks
                         next_gc = time.monotonic() + 1.0
             finally:
+                if gate is not None:
+                    gate.clear()
                 if gc_off:
                     gc.enable()
         except BaseException as exc:             # every way out goes through run() -> _shutdown
@@ -634,13 +645,20 @@ class Daemon:
             if gc_off:
                 gc.disable()                      # as on the control thread: young ones collected below
             next_gc = time.monotonic() + 1.0
+            gate = self.gate
             while not stop.is_set():
                 await self.clock.sleep_until(st.t_next, fast=fast_clock and self.sm.mode in flying)
+                if gate is not None:              # a worker switched in mid-pass gives the GIL back
+                    gate.in_pass = True
                 self._loop_step(st)
+                if gate is not None:
+                    gate.in_pass = False
                 if gc_off and time.monotonic() >= next_gc:
                     gc.collect(0)
                     next_gc = time.monotonic() + 1.0
         finally:
+            if self.gate is not None:
+                self.gate.clear()
             if gc_off:
                 gc.enable()
             self._close_calls()
@@ -697,7 +715,9 @@ class Daemon:
             self._notify(compute)
         if self.telemetry is not None and now - self._last_tm >= self._tm_period:
             self._last_tm = now
-            self.telemetry.offer(snapshot.telemetry(self, now))
+            # the tick's values taken here, the dicts built on the publisher's thread (snapshot.py)
+            cap = snapshot.capture(self, now)
+            self.telemetry.offer_later(lambda: snapshot.telemetry_from(self, cap))
         if self._auto is not None:
             self._auto_step(now)
         if (self.sm.mode == Mode.ABORT and self.cfg.sim is not None and self.cfg.sim.exit_when_done
@@ -786,12 +806,15 @@ class Daemon:
         self.log = await loop.run_in_executor(None, self._make_recorder)
         for msg, level in getattr(self, "_recorder_notes", []):
             self.note(msg, level=level, kind="log")
-        if self.log is not None and self.log.live is not None:
-            self.live_url = self.log.live.url
+        if self.log is not None:
+            self.log.gate = self.gate
+            if self.log.live is not None:
+                self.live_url = self.log.live.url
         if self.cfg.telemetry.enabled:
             from liva_fsw.app.telemetry import Telemetry
             self.telemetry = await loop.run_in_executor(
                 None, lambda: Telemetry(self.cfg.vehicle_id, self.cfg.telemetry, intake=self.intake))
+            self.telemetry.gate = self.gate
 
     def _make_recorder(self):
         """The flight log and live view (liva_fsw/app/log/setup.py); runs in the executor."""

@@ -434,6 +434,7 @@ class Recorder:
         self.on_health = on_health
         self._ticks: deque = deque()
         self._other: deque = deque()
+        self.gate = None                     # the daemon's DeadlineGate (app/daemon/gate.py), or None
         self._view = None                    # newest camera frame taken: (t, image, result)
         self._view_wall = -math.inf
         self._view_period = 1.0 / max((s.rates.image_hz for s in self.sinks), default=1.0)
@@ -471,8 +472,13 @@ class Recorder:
             if not self.block_when_full:
                 self.dropped += 1
                 return
+            gate = self.gate
+            if gate is not None:            # the loop waits on this thread: it must not give way
+                gate.in_pass = False
             while len(q) >= self.max_queue and not self._stop:
                 time.sleep(0.001)
+            if gate is not None:
+                gate.in_pass = True
         q.append(item)
 
     def event(self, t: float, message: str, *, level: str = "info", name: str = "daemon") -> None:
@@ -535,10 +541,15 @@ class Recorder:
 
     def _drain(self) -> None:
         q, o = self._ticks, self._other
+        gate = self.gate
         while o:
+            if gate is not None:
+                gate.wait()
             self._guard(self._handle_other, o.popleft())
         n = len(q)
         for _ in range(n):
+            if gate is not None:            # off the GIL across the control loop's deadlines
+                gate.wait()
             self._guard(self._tick, q.popleft())
         v = self._view
         if v is not None:
