@@ -67,7 +67,7 @@ class DeadlineGate:
         while self.in_pass and n < self.max_yields:
             time.sleep(self.yield_s)
             n += 1
-        self.yields += n
+            self.yields += 1
         t = self.deadline
         now = time.monotonic()
         if now < t - self.guard_s or now > t + self.after_s:
