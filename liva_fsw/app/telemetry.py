@@ -258,6 +258,8 @@ class Telemetry:
                     self._pubs["event"].put(dumps(ev))
                     self.published += 1
                 if callable(mail):
+                    if gate is not None:
+                        gate.wait()
                     mail = mail()
                 if mail:
                     for name, msg in mail.items():

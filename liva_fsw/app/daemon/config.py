@@ -143,7 +143,7 @@ class DaemonConfig:
     sim: SimConfig | None
     neutral_confirm_timeout_s: float = 2.0
     gil_switch_interval_s: float = 0.0002
-    gil_gate_us: float = 80.0            # other threads stand aside this long before a deadline (0: off; gate.py)
+    gil_gate_us: float = 150.0           # other threads stand aside this long before a deadline (0: off; gate.py)
     rt_priority: int = 0                 # SCHED_FIFO priority of the control thread (0: normal scheduling)
     cpu_affinity: tuple[int, ...] = ()   # CPUs of the control thread (empty: any)
     spin_us: float = 100.0               # busy-wait before each deadline (docs/daemon.md, "Timing")
@@ -523,7 +523,7 @@ def load_daemon_config(path: str | Path | None = None, *, sim_default: bool = Fa
         hold_after_mission=d.boolean("hold_after_mission", True),
         neutral_confirm_timeout_s=d.number("neutral_confirm_timeout_s", 2.0, lo=0.05, hi=30.0),
         gil_switch_interval_s=d.number("gil_switch_interval_s", 0.0002, lo=1e-5, hi=0.1),
-        gil_gate_us=d.number("gil_gate_us", 80.0, lo=0.0, hi=500.0),
+        gil_gate_us=d.number("gil_gate_us", 150.0, lo=0.0, hi=500.0),
         rt_priority=d.integer("rt_priority", 0, lo=0, hi=99),
         cpu_affinity=_cpus(d),
         spin_us=d.number("spin_us", 100.0, lo=0.0, hi=1000.0),

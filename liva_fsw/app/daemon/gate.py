@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 import time
 
-GUARD_S = 80e-6           # a worker stops this long before a deadline (a piece of its work is shorter)
+GUARD_S = 150e-6          # a worker stops this long before a deadline (a piece of its work is shorter)
 AFTER_S = 150e-6          # ... and sleeps until this long after it (the control pass, most of the time)
 YIELD_S = 50e-6           # a worker caught mid-pass sleeps this long (and again while the pass lasts)
 MAX_YIELDS = 20           # ... at most this many times in a row (1 ms)

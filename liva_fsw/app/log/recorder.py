@@ -525,6 +525,8 @@ class Recorder:
                 self._guard(self._send_flown, self._last_tick[T_T], len(self._flown) - 1)
             if time.monotonic() >= next_flush or stop:
                 next_flush = time.monotonic() + self.flush_interval_s
+                if self.gate is not None:
+                    self.gate.wait()
                 self._flush()
             if stop:
                 return
