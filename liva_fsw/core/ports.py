@@ -229,7 +229,7 @@ class ThrusterOutput(Driver):
     def sanitize(self, pwm_us) -> np.ndarray:
         """Finite, clamped copy of ``pwm_us``: a non-finite channel becomes neutral (counted),
         an out-of-range one is clamped (counted)."""
-        if type(pwm_us) is np.ndarray and pwm_us.dtype is _F64 and pwm_us.ndim == 1:
+        if type(pwm_us) is np.ndarray and pwm_us.dtype == _F64 and pwm_us.ndim == 1:
             arr = pwm_us.copy()                  # (the caller's array is never changed)
         else:
             arr = np.array(pwm_us, dtype=float).reshape(-1)

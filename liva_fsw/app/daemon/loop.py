@@ -84,7 +84,7 @@ _F64 = np.dtype(np.float64)
 
 def _ref66(r) -> np.ndarray:
     """The reference as the kernels take it: a C-contiguous float64 (3, 6) array."""
-    if type(r) is np.ndarray and r.dtype is _F64 and r.shape == (3, 6) and r.flags.c_contiguous:
+    if type(r) is np.ndarray and r.dtype == _F64 and r.shape == (3, 6) and r.flags.c_contiguous:
         return r
     a = np.ascontiguousarray(r, dtype=np.float64)
     if a.shape != (3, 6):
@@ -96,7 +96,7 @@ def _ref66(r) -> np.ndarray:
 def _sample3(v) -> np.ndarray | None:
     """A sensor's 3-vector as the kernels take it (a C-contiguous float64 (3,) array, no copy when
     it is one), or None when any of its numbers is not finite (it must not reach the estimator)."""
-    if not (type(v) is np.ndarray and v.dtype is _F64 and v.shape == (3,) and v.flags.c_contiguous):
+    if not (type(v) is np.ndarray and v.dtype == _F64 and v.shape == (3,) and v.flags.c_contiguous):
         v = np.ascontiguousarray(v, dtype=np.float64).reshape(3)
     a, b, c = v.tolist()
     if math.isfinite(a) and math.isfinite(b) and math.isfinite(c):
