@@ -241,3 +241,37 @@ def test_gate_off_flies_the_same(tmp_path):
     assert code == 0 and d.gate is None and ticks > 1000
     from liva_fsw.app.log.reader import read_flight
     assert len(read_flight(tmp_path / "flight.mcap").control) >= ticks
+
+
+def test_the_control_thread_marks_its_passes_and_publishes_its_next_deadline(tmp_path):
+    """On the control thread (a deterministic clock of kind "realtime"): during each pass the
+    gate says a pass is in progress, between passes it holds the next deadline on
+    CLOCK_MONOTONIC (one period ahead of the pass), and the stop clears it."""
+    from tests.test_perf_loop import _daemon, _run
+    from liva_fsw.app.daemon import EXIT_OK
+
+    d = _daemon(tmp_path)
+    orig = d.tick
+    seen = []
+
+    def tick(now, dt):
+        before = d.gate.deadline
+        seen.append((d.gate.in_pass, before, time.monotonic()))
+        orig(now, dt)
+        if len(seen) == 40:
+            d.request_stop("done")
+
+    d.tick = tick
+
+    async def main():
+        return await d.run()
+
+    assert _run(d, main) == EXIT_OK
+    assert all(in_pass for in_pass, _, _ in seen)
+    # from the second pass on, each pass finds the deadline the previous one published: finite,
+    # and later than the one before (CLOCK_MONOTONIC plus the time to the next deadline)
+    assert seen[0][1] == math.inf
+    published = [t for _, t, _ in seen[1:]]
+    assert all(math.isfinite(t) for t in published)
+    assert all(b > a for a, b in zip(published, published[1:]))
+    assert d.gate.deadline == math.inf and not d.gate.in_pass

@@ -211,6 +211,10 @@ def daemon_run(rate_hz: float, duration_s: float, tmp: Path, priority: int, cpus
         "period_error_us": {"median": _q(err, 50), "p99": _q(err, 99),
                             "max": round(float(err.max()), 1) if len(err) else None},
         "overruns": d.stats.overruns,
+        # the log and telemetry threads standing aside before deadlines / handing a pass the GIL back
+        "gil_gate": ({"guard_us": round(d.gate.guard_s * 1e6, 1), "waits": d.gate.waits,
+                      "waited_ms": round(d.gate.waited_s * 1e3, 1), "yields_to_pass": d.gate.yields}
+                     if d.gate is not None else "off"),
         "cpu_process_pct": round(100 * cpu_proc / wall, 1),
         "sim_physics_pct_of_wall": round(100 * d.physics_s / wall, 1),
         "log_bytes": d.log_path.stat().st_size if d.log_path and d.log_path.exists() else 0,
