@@ -92,7 +92,6 @@ def _ref66(r) -> np.ndarray:
     return a
 
 
-
 def _sample3(v) -> np.ndarray | None:
     """A sensor's 3-vector as the kernels take it (a C-contiguous float64 (3,) array, no copy when
     it is one), or None when any of its numbers is not finite (it must not reach the estimator)."""
