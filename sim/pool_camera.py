@@ -469,3 +469,165 @@ def charuco_views(camera: CameraModel, spec=None, *, n: int = 20, seed: int = 0,
         p_c = centre - d * R_pc[:, 2] + off[0] * R_pc[:, 0] + off[1] * R_pc[:, 1]
         out.append(rend.render(R_pc, p_c, rng=np.random.default_rng(seed * 1000 + k)))
     return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Rendering in a separate process
+# ----------------------------------------------------------------------------------------------
+
+RENDER_START_TIMEOUT_S = 120.0     # building the textured pool (seconds on a loaded machine) + imports
+RENDER_FRAME_TIMEOUT_S = 10.0      # one frame; a render process that takes longer is stuck
+
+
+class RenderError(RuntimeError):
+    """The render process failed (its message says why) or stopped answering."""
+
+
+def _render_main(conn, shm_name: str, camera: CameraModel, pool_map, config: "SimCameraConfig") -> None:
+    """The render process: a :class:`SimCamera` that renders each requested capture
+    ``(t, eta, eta_dot, index)`` into the shared image buffer and answers with what it cost."""
+    from multiprocessing import shared_memory
+    shm = None
+    try:
+        import cv2
+        cv2.setNumThreads(1)
+        shm = shared_memory.SharedMemory(name=shm_name)
+        img = np.ndarray((camera.height, camera.width), np.uint8, buffer=shm.buf)
+        pose = [0.0, np.zeros(6), np.zeros(6)]
+        t0 = time.perf_counter()
+        src = SimCamera(camera, pool_map, lambda t: pose[1] + pose[2] * (t - pose[0]), config, t0=0.0)
+        src.open()
+        # the first frame costs ~10x the others (first-touch of the buffers): paid here, with a
+        # throw-away noise stream so the camera's own stream is not consumed
+        R_pc, p_c = camera_pose(np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0]), camera)
+        src.renderer.render(R_pc, p_c, rng=np.random.default_rng(0))
+        conn.send(("ready", time.perf_counter() - t0))
+    except BaseException as exc:      # noqa: BLE001 - said to the parent, which raises it
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        if shm is not None:
+            shm.close()
+        return
+    try:
+        while True:
+            try:
+                msg = conn.recv()
+            except (EOFError, OSError):   # the parent is gone
+                return
+            if msg[0] == "stop":
+                return
+            _, t, eta, eta_dot, index = msg
+            try:
+                w0, c0 = time.perf_counter(), time.thread_time()
+                pose[:] = [float(t), np.asarray(eta, float), np.asarray(eta_dot, float)]
+                f = src.frame_at(float(t), int(index))
+                img[:] = f.image
+                conn.send(("frame", int(index), bool(f.info.get("blackout")),
+                           time.thread_time() - c0, time.perf_counter() - w0))
+            except Exception as exc:  # noqa: BLE001 - one bad frame is said, the process lives on
+                conn.send(("frame_error", int(index), f"{type(exc).__name__}: {exc}"))
+    finally:
+        del img
+        shm.close()
+        src.close()
+
+
+class RenderProcess:
+    """A :class:`SimCamera` rendering in a process of its own, so that the ~50 ms of CPU a
+    640x480 frame costs (``liva-fsw bench pose``: ``render_*``) neither holds the flight
+    process's GIL nor stalls its 1 kHz loop: a real camera's exposure and readout cost the flight
+    computer nothing either.  ``render(t, eta, eta_dot, index)`` sends one capture (the true pose
+    at t and its rate, for the motion blur) and blocks -- releasing the GIL -- until the image is
+    in the shared-memory buffer; it returns the :class:`~liva_fsw.drivers.frames.Frame`, stamped
+    at capture, with ``info`` = ``blackout``, ``render_cpu_s``, ``render_wall_s``.  The process
+    is started with ``spawn`` (a fork of a process with threads is unsafe) and exits when the
+    pipe closes, so it never outlives its parent."""
+
+    def __init__(self, camera: CameraModel, pool_map, config: SimCameraConfig | None = None, *,
+                 start_timeout_s: float = RENDER_START_TIMEOUT_S):
+        self.camera, self.pool_map = camera, pool_map
+        self.cfg = config or SimCameraConfig()
+        self.start_timeout_s = float(start_timeout_s)
+        self._proc = None
+        self._conn = None
+        self._shm = None
+        self._lock = threading.Lock()
+        self.build_s: float | None = None
+        self.frames = 0
+
+    def start(self) -> "RenderProcess":
+        import multiprocessing as mp
+        from multiprocessing import shared_memory
+        ctx = mp.get_context("spawn")
+        w, h = self.camera.width, self.camera.height
+        self._shm = shared_memory.SharedMemory(create=True, size=w * h)
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_render_main, name="sim-camera-render", daemon=True,
+                                 args=(child, self._shm.name, self.camera, self.pool_map, self.cfg))
+        self._proc.start()
+        child.close()
+        try:
+            msg = self._recv(self.start_timeout_s, "to start")
+        except BaseException:
+            self.close()
+            raise
+        if msg[0] != "ready":
+            self.close()
+            raise RenderError(f"simulated camera: the render process failed to start: {msg[1]}")
+        self.build_s = float(msg[1])
+        return self
+
+    def _recv(self, timeout: float, what: str):
+        end = time.monotonic() + timeout
+        while True:
+            left = end - time.monotonic()
+            if left <= 0:
+                raise RenderError(f"simulated camera: the render process did not answer {what} within {timeout:g} s")
+            try:
+                if self._conn.poll(min(left, 0.5)):
+                    return self._conn.recv()
+            except (EOFError, OSError) as exc:
+                raise RenderError(f"simulated camera: the render process ended "
+                                  f"(exit code {self._proc.exitcode if self._proc else None})") from exc
+            if self._proc is not None and not self._proc.is_alive() and not self._conn.poll(0):
+                raise RenderError(f"simulated camera: the render process ended (exit code {self._proc.exitcode})")
+
+    @property
+    def alive(self) -> bool:
+        return self._proc is not None and self._proc.is_alive()
+
+    def render(self, t: float, eta: np.ndarray, eta_dot: np.ndarray, index: int) -> Frame:
+        with self._lock:
+            if self._conn is None:
+                raise RenderError("simulated camera: the render process is not running")
+            self._conn.send(("frame", float(t), np.asarray(eta, float), np.asarray(eta_dot, float), int(index)))
+            msg = self._recv(RENDER_FRAME_TIMEOUT_S, f"frame {index}")
+            if msg[0] == "frame_error":
+                raise RenderError(f"simulated camera: frame {msg[1]}: {msg[2]}")
+            w, h = self.camera.width, self.camera.height
+            img = np.ndarray((h, w), np.uint8, buffer=self._shm.buf).copy()
+            self.frames += 1
+        return Frame(float(t), img, int(index), truth=np.asarray(eta, float),
+                     info={"blackout": msg[2], "render_cpu_s": msg[3], "render_wall_s": msg[4]})
+
+    def close(self) -> None:
+        if self._conn is not None:
+            try:
+                self._conn.send(("stop",))
+            except (OSError, ValueError):
+                pass
+        if self._proc is not None:
+            self._proc.join(2.0)
+            if self._proc.is_alive():
+                self._proc.terminate()
+                self._proc.join(2.0)
+            self._proc = None
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+        if self._shm is not None:
+            self._shm.close()
+            try:
+                self._shm.unlink()
+            except FileNotFoundError:
+                pass
+            self._shm = None

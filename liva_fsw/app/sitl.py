@@ -54,6 +54,13 @@ import numpy as np  # noqa: E402
 from liva_fsw.core.constants import STANDARD_GRAVITY_M_S2  # noqa: E402
 from liva_fsw.sim.vn100 import specific_force_at_rest  # noqa: E402
 
+#: ``liva-fsw sitl`` exit code when no mission was flown (held before it started: the one-line
+#: reason says by which check and why), so there are no mission metrics
+EXIT_NO_MISSION = 4
+#: The daemon's health checks that gate the auto arm, by the failsafe whose threshold they use
+HEALTH_CHECKS = {"IMU": "stale_imu", "position": "stale_position", "thruster link": "thruster_link",
+                 "estimator": None}
+
 
 class BoardActuator:
     """What the simulated board outputs, as the plant's actuator (``SimWorld.set_actuator``).
@@ -150,7 +157,7 @@ class Sitl:
                  live: bool = True, live_port: int | None = None,
                  board_url: str | None = None, board_baud: int = 115200, monitor_url: str | None = None,
                  board_params_file: str | None = None,
-                 trajectory: str | None = None):
+                 trajectory: str | None = None, start_timeout_s: float = 60.0):
         self.controller, self.scenario, self.seed = controller, scenario, int(seed)
         self.trajectory = trajectory            # None: the scenario's reference
         self.duration_s = float(duration_s)
@@ -168,6 +175,11 @@ class Sitl:
         self.vn = None
         self.daemon = None
         self.world = None
+        # the mission must have started this long after the daemon is ready (auto arm and start
+        # wait for healthy sensors): otherwise the flight is stopped and says what held it
+        self.start_timeout_s = float(start_timeout_s)
+        self.no_mission_reason: str | None = None
+        self.mission_started = False
         self._tmp = tempfile.mkdtemp(prefix="liva-sitl-")
         self._cmd_log: deque = deque(maxlen=400000)   # (t_mono, t_sensor of the tick's IMU sample, pwm key)
         self._tick_sample = None
@@ -304,7 +316,69 @@ class Sitl:
 
     def fly(self) -> int:
         from liva_fsw.app.daemon import run_daemon
-        return run_daemon(self.daemon)
+        done = threading.Event()
+        guard = threading.Thread(target=self._start_guard, args=(done,), name="sitl-start-guard", daemon=True)
+        guard.start()
+        try:
+            return run_daemon(self.daemon)
+        finally:
+            done.set()
+            guard.join(2.0)
+
+    def _start_guard(self, done: threading.Event) -> None:
+        """Stop the daemon when its mission has not started ``start_timeout_s`` after it is ready
+        (the auto arm waits for healthy sensors: a camera that never delivers a fresh fix holds it
+        for ever), with the check that held it as the stop reason."""
+        from liva_fsw.app.daemon.state import Mode
+        d = self.daemon
+        t_ready = None
+        while not done.wait(0.1):
+            if d.sm.mode in (Mode.MISSION,) or d.t_mission0 is not None or d.missions_completed:
+                self.mission_started = True
+                return
+            if not d.ready:
+                continue
+            t_ready = time.monotonic() if t_ready is None else t_ready
+            if time.monotonic() - t_ready >= self.start_timeout_s:
+                self.no_mission_reason = self._held_reason()
+                d.request_stop(f"no mission: {self.no_mission_reason}")
+                return
+
+    def _held_reason(self) -> str:
+        """Why the mission has not started: the first failsafe that triggered, else the health
+        checks that keep the auto arm back (with the failsafe whose threshold each uses), and the
+        position source's own reason when it has no fix."""
+        d = self.daemon
+        now = d.clock.now()
+        mode = d.sm.mode.value
+        trig = [e for e in d.events if e.get("kind") == "failsafe" and e.get("event") == "triggered"]
+        if trig:
+            why = f"held by failsafe {trig[0].get('name')} ({trig[0]['message']})"
+        else:
+            healthy, probs = d.health(now)
+            if healthy:
+                why = f"sensors healthy now but the auto arm/start did not happen (mode {mode})"
+            else:
+                parts = []
+                for p in probs.split("; "):
+                    name = next((v for k, v in HEALTH_CHECKS.items() if p.startswith(k)), None)
+                    parts.append(f"{p} (the {name} failsafe's limit)" if name else p)
+                why = "auto arm refused: " + "; ".join(parts)
+        pos = d.position
+        fix = pos.latest()
+        detail = []
+        if fix is not None:
+            detail.append(f"newest position fix {now - fix.t:.2f} s old")
+        reason = pos.no_fix_reason() if hasattr(pos, "no_fix_reason") else None
+        if reason and (fix is None or now - fix.t > d.cfg.failsafes["stale_position"].threshold):
+            detail.append(f"position source: {reason}")
+        st = pos.stats() if hasattr(pos, "stats") else {}
+        if isinstance(st, dict) and "fix_rate_hz" in st:
+            fr = st.get("fix_rate_hz")
+            detail.append(f"camera {st.get('fixes', 0)} fixes of {st.get('captures', 0)} captures"
+                          + (f" ({fr:.1f} Hz)" if fr else ""))
+        return (f"mission not started {self.start_timeout_s:g} s after the daemon was ready, mode {mode}: {why}"
+                + (" [" + "; ".join(detail) + "]" if detail else ""))
 
     def close(self) -> None:
         for p in (self.vn, self.board, self.monitor):
@@ -318,19 +392,31 @@ class Sitl:
 
     # -- results -----------------------------------------------------------------------------
     def metrics(self) -> dict | None:
+        """The flight's metrics, or None (``no_mission_reason`` then says why in one line)."""
         d = self.daemon
         if d is None or not d.log_path or not Path(d.log_path).exists():
+            self.no_mission_reason = self.no_mission_reason or "no flight log to compute metrics from"
             return None
         from liva_fsw.app.cli.log import flight_metrics
-        met = flight_metrics(d.log_path)
+        try:
+            met = flight_metrics(d.log_path)
+        except ValueError as exc:          # the log holds no mission: say what held it
+            if self.no_mission_reason is None:
+                self.no_mission_reason = (f"no mission in the log (stop reason: {d.stop_reason or 'none'}; "
+                                          f"{exc})")
+            return None
+        pos_stats = d.position.stats() if hasattr(d.position, "stats") else {}
         met.update(stop_reason=d.stop_reason, neutral_confirmed=bool(d.neutral_confirmed),
                    missions_completed=d.missions_completed, timing=d.stats.summary(),
-                   drivers={"attitude": _jsonable(d.attitude.stats()), "thrusters": _jsonable(d.thrusters.stats())},
+                   drivers={"attitude": _jsonable(d.attitude.stats()), "thrusters": _jsonable(d.thrusters.stats()),
+                            "position": _jsonable(pos_stats)},
                    board=({"apply_ticks": self.board.apply_ticks, "rejected_overrides": self.board.rejected_overrides,
                            "overrides_received": len(self.board.override_log)} if self.board is not None else
                           {"external": self.board_url, "monitor": self.monitor.stats() if self.monitor else None}),
                    vn100=_jsonable(self.vn.stats()),
                    failsafe_events=[e["message"] for e in d.events if e.get("kind") == "failsafe"])
+        met["stale_position_events"] = sum(1 for e in d.events if e.get("kind") == "failsafe"
+                                           and e.get("name") == "stale_position" and e.get("event") == "triggered")
         return met
 
     def latency(self) -> dict:

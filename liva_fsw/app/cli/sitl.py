@@ -2,6 +2,7 @@
 
     liva-fsw sitl                                  # the 100 s tracking mission, real time
     liva-fsw sitl --duration 15 --compare          # ... beside the in-process `liva-fsw sim` run
+    liva-fsw sitl --camera --scenario vehicle-tracking --trajectory r1-pool   # x, y, z from the camera
     liva-fsw sitl --peers-only                     # only the simulated vehicle and its peers
     liva-fsw sitl --board tcp:127.0.0.1:5760 --monitor tcp:127.0.0.1:5762   # a real ArduSub SITL
     liva-fsw sitl --board /dev/ttyACM0 --board-baud 115200                  # a bench autopilot
@@ -9,7 +10,8 @@
 The simulated ArduSub board listens on UDP 127.0.0.1 and the simulated VN-100 serves a pty; both
 are printed at start-up.  The daemon drives the board with the real ``mavlink`` thruster driver
 (50 Hz RC override) and reads the pty with the real ``vn100`` driver; position comes from the
-in-process ``sim`` driver.  ``--board URL`` puts an external board in the simulated one's place
+in-process ``sim`` driver, or with ``--camera`` from rendered pool-camera frames through the real
+pose mapper (liva_fsw/data/daemon_sitl_camera.toml).  ``--board URL`` puts an external board in the simulated one's place
 (its parameters restored when the flight ends); the plant then flies on that board's
 SERVO_OUTPUT_RAW, read on ``--monitor URL`` (a second link of the board) or on the driver's own
 link.  The flight is logged (``--log``) and served live like the daemon's
@@ -37,6 +39,14 @@ def register(sub) -> None:
                    help="fly this reference (default: the scenario's; r1-pool / r2-pool fit the pool's camera range)")
     p.add_argument("--config", help="base daemon config (default: the shipped daemon_sim.toml); its drivers "
                                     "are replaced by the SITL's")
+    p.add_argument("--camera", action="store_true",
+                   help="x, y, z from rendered camera frames through the real pose mapper, rendered in a process "
+                        "of their own at 10 fps (= --config liva_fsw/data/daemon_sitl_camera.toml); with "
+                        "--scenario vehicle-tracking the plant's thrusters have their dynamics")
+    p.add_argument("--start-timeout", type=bounded("--start-timeout", 0.0, 3600.0, lo_open=True, unit="s"),
+                   default=60.0, metavar="S",
+                   help="stop when the mission has not started S s after the daemon is ready, saying what held it "
+                        "(exit code 4; default 60)")
     p.add_argument("--log", help="flight log file (default: <log.dir>/<vehicle>-sitl-<time>.mcap)")
     p.add_argument("--telemetry", action="store_true", help="zenoh telemetry on the config's listen endpoints")
     p.add_argument("--no-live", action="store_true", help="no Foxglove live view (default: served as [live] says)")
@@ -102,10 +112,18 @@ def run(args) -> int:
         from liva_fsw.drivers.mavlink.budget import is_serial_url
         if not (args.board.startswith(("tcp:", "tcpin:", "udp:", "udpin:", "udpout:")) or is_serial_url(args.board)):
             raise ConfigError(None, "--board", args.board, "tcp:HOST:PORT, udpin:/udpout:HOST:PORT or a serial device")
+    if args.camera and args.config:
+        raise ConfigError(None, "--camera", "with --config", "one of them (--camera is --config "
+                          "liva_fsw/data/daemon_sitl_camera.toml)")
     if args.peers_only:
         return _peers_only(args)
+    config = args.config
+    if args.camera:
+        from liva_fsw.core.config import data_path
+        config = str(data_path("daemon_sitl_camera.toml"))
     s = Sitl(controller=args.controller, scenario=args.scenario, seed=args.seed, duration_s=args.duration,
-             log_path=args.log, telemetry=args.telemetry, quiet=args.quiet, config=args.config,
+             log_path=args.log, telemetry=args.telemetry, quiet=args.quiet, config=config,
+             start_timeout_s=args.start_timeout,
              live=not args.no_live, live_port=args.live_port,
              board_url=args.board, board_baud=args.board_baud, monitor_url=args.monitor,
              board_params_file=args.board_params_file,
@@ -120,8 +138,9 @@ def run(args) -> int:
     finally:
         s.close()
     if met is None:
-        print("liva-fsw sitl: no flight log to compute metrics from", file=sys.stderr)
-        return code or 1
+        from liva_fsw.app.sitl import EXIT_NO_MISSION
+        print(f"liva-fsw sitl: no mission metrics: {s.no_mission_reason}", file=sys.stderr)
+        return EXIT_NO_MISSION
     met["exit_code"] = code
     out = {"sitl": met}
     if lat is not None:
