@@ -99,6 +99,7 @@ class SimWorldPoseMapper(PoseMapper):
         self._solve_cpu = 0.0
         self._rendered = 0
         self._t_first = self._t_last = None
+        self._last_capture_eta: np.ndarray | None = None
         # frames: (t_capture, eta, eta_dot, epoch) waiting for the worker; results:
         # (t_deliver, SolveResult) waiting for their latency
         self._queue: deque = deque()
@@ -129,6 +130,7 @@ class SimWorldPoseMapper(PoseMapper):
                     self._dropped += len(self._queue)
                     self._queue.clear()
                 self._queue.append((t, eta, eta_dot, self._epoch))
+                self._last_capture_eta = eta
                 self._captures += 1
                 self._cv.notify_all()
         if self.lockstep:
@@ -152,8 +154,14 @@ class SimWorldPoseMapper(PoseMapper):
         return bool(self._queue) and self._queue[0][0] + self._cfg.latency_s <= t + EPS_S
 
     def _resample(self, t: float, world) -> None:
-        """The vehicle was moved (placed at the start): what was captured before the move gives no fix."""
+        """The vehicle was moved (placed at the start): what was captured before the move gives no
+        fix.  A "move" to the very pose of the newest capture (``liva-fsw sitl`` holds the vehicle at
+        its start pose until the mission starts) is none: those frames stay good."""
+        eta = np.asarray(world.plant.eta, float)
         with self._cv:
+            last = self._last_capture_eta
+            if last is not None and np.allclose(eta, last, rtol=0.0, atol=1e-9):
+                return
             self._epoch += 1
             self._done.clear()
 

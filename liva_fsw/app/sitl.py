@@ -96,6 +96,27 @@ class BoardActuator:
         return None
 
 
+class LaunchHold:
+    """The simulated vehicle held at rest at the mission's start pose until the mission starts
+    (a "sensor" of the world: ``_sample_now`` after every physics step), as a vehicle is held at
+    its start point in the water until it is armed and sent.  Without it the vehicle drifts while
+    the daemon boots and arms (it floats ~2 m up in a few seconds at neutral thrust) and the
+    placement at mission start (``[sim] place_at_start``) is a jump of metres, which the ideal
+    position source hides but a camera cannot: its last fix before the jump is of the old place,
+    and the estimator, reset at the start, takes the jump for a velocity."""
+
+    def __init__(self, eta0: np.ndarray):
+        self.eta0 = np.asarray(eta0, float).copy()
+
+    def _sample_now(self, _t: float, world) -> None:
+        if world.t_scenario0 is None:
+            world.plant.eta = self.eta0.copy()
+            world.plant.nu = np.zeros(6)
+
+    def _resample(self, _t: float, _world) -> None:
+        pass
+
+
 class BoardMonitor:
     """SERVO_OUTPUT_RAW of an external board, for the plant: on an independent monitor link
     (system id 254, not the board's SYSID_MYGCS, asking for 400 Hz: ArduPilot gives 333) or on
@@ -280,10 +301,26 @@ class Sitl:
                                         shared_options=self._thruster_options(), clock=backend.now)
         self.actuator.world = w
         w.set_actuator(self.actuator)
+        self._start_at_reference(w, cfg)
         # the world steps on its own thread from now on (the daemon's loop also catches it up)
         w.start_realtime(threaded=True)
         self._probe(d)
         return d
+
+    def _start_at_reference(self, w, cfg) -> None:
+        """The world's initial condition is the scenario's reference at t = 0 plus its initial
+        error; with ``--trajectory`` the flown reference's start replaces the scenario's (the
+        pool-sized r1-pool starts 0.5 m above r1), and the vehicle is held there until the
+        mission starts (:class:`LaunchHold`)."""
+        from liva_fsw.core.trajectory import reference
+        if cfg.mission.trajectory in ("r1", "r2", "r1-pool", "r2-pool"):
+            r_scen = np.asarray(reference(w.scenario.reference).eval(0.0)[0], float)
+            r_flown = np.asarray(reference(cfg.mission.trajectory).eval(0.0)[0], float)
+            with w.lock:
+                w.rl.eta0 = w.rl.eta0 - r_scen + r_flown
+                w.plant.eta = w.rl.eta0.copy()
+                w.plant.nu = np.zeros(6)
+        w.attach(LaunchHold(w.rl.eta0))
 
     def _probe(self, d) -> None:
         """Record which IMU sample each PWM handed to the MAVLink driver was computed from."""

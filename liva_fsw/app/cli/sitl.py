@@ -41,7 +41,7 @@ def register(sub) -> None:
                                     "are replaced by the SITL's")
     p.add_argument("--camera", action="store_true",
                    help="x, y, z from rendered camera frames through the real pose mapper, rendered in a process "
-                        "of their own at 10 fps (= --config liva_fsw/data/daemon_sitl_camera.toml); with "
+                        "of their own at 15 fps, 320x240 (= --config liva_fsw/data/daemon_sitl_camera.toml); with "
                         "--scenario vehicle-tracking the plant's thrusters have their dynamics")
     p.add_argument("--start-timeout", type=bounded("--start-timeout", 0.0, 3600.0, lo_open=True, unit="s"),
                    default=60.0, metavar="S",
