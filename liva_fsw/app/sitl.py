@@ -452,6 +452,20 @@ class Sitl:
                           {"external": self.board_url, "monitor": self.monitor.stats() if self.monitor else None}),
                    vn100=_jsonable(self.vn.stats()),
                    failsafe_events=[e["message"] for e in d.events if e.get("kind") == "failsafe"])
+        # effort beside tracking: the chatter figure (TV of PWM per second, time at a rail) and
+        # the range of what the daemon commanded during the mission (at the control rate)
+        from liva_fsw.app.cli.log import flight_chatter, mission_arrays
+        try:
+            a, info = mission_arrays(d.log_path)
+            met["chatter"] = flight_chatter(a, info["metadata"])
+            pwm = np.asarray(a.get("pwm_us"), float)
+            met["mission_pwm_us"] = ({"finite": bool(np.all(np.isfinite(pwm))), "min": float(np.nanmin(pwm)),
+                                      "max": float(np.nanmax(pwm)), "ticks": int(pwm.shape[0])}
+                                     if pwm.ndim == 2 and pwm.size else None)
+        except (ValueError, KeyError) as exc:
+            met["chatter"] = None
+            met["mission_pwm_us"] = None
+            met["chatter_error"] = str(exc)
         met["stale_position_events"] = sum(1 for e in d.events if e.get("kind") == "failsafe"
                                            and e.get("name") == "stale_position" and e.get("event") == "triggered")
         return met
