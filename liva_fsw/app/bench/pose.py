@@ -8,7 +8,9 @@ attitude 0, for t in [0, 20] s: the camera (0.10 m below the body origin) climbs
 a 640x480 down-looking camera and 0.20 m markers are specified for, and leaves a 4 m pool.)
 A second run, ``r1_wobble``, adds +-5 deg roll/pitch oscillation and r2's yaw psi_d = sin(0.016 pi t).
 
-Speed: detection + pose on pre-rendered frames, one OpenCV thread, at 640x480 and 1280x720.
+Speed: detection + pose on pre-rendered frames, one OpenCV thread, at 640x480, 1280x720 and
+320x240 (the SITL camera's sensor mode).  Render cost (``render_*``): what the simulated camera
+spends per frame along r1-pool, in process and through the SITL twin's render process.
 """
 from __future__ import annotations
 
@@ -166,6 +168,60 @@ def speed(width: int, height: int, *, n_frames: int = 40, repeats: int = 3) -> d
             "fix_share": fixes / len(t)}
 
 
+def render_speed(width: int, height: int, *, n_frames: int = 40, process: bool = True) -> dict:
+    """What one simulated camera frame costs to render (the SITL camera twin's share, not the
+    flight code's) along r1-pool (the pool-sized r1 that ``liva-fsw sitl --camera`` flies), in this
+    process (thread CPU time) and, with ``process``, through the twin's render process
+    (:class:`liva_fsw.sim.pool_camera.RenderProcess`: the round trip the pose mapper's worker
+    waits for, and the child's CPU per frame)."""
+    import cv2
+    from liva_fsw.core.trajectory import r1_pool
+    from liva_fsw.drivers.camera_model import load_camera
+    from liva_fsw.drivers.pool_map import load_map
+    from liva_fsw.sim.pool_camera import RenderProcess, SimCamera, SimCameraConfig
+    cv2.setNumThreads(1)
+    ref = r1_pool()
+    camera = load_camera().scaled(width, height)
+    pool_map = load_map()
+    ts = np.linspace(0.0, 100.0, n_frames)
+    poses = [np.asarray(ref.eval(float(t))[0], float) for t in ts]
+    rates = [np.asarray(ref.eval(float(t))[1], float) for t in ts]
+    cam = SimCamera(camera, pool_map, lambda t: pose[0] + pose[1] * (t - pose[2]), SimCameraConfig(realtime=False), t0=0.0)
+    pose = [poses[0], rates[0], 0.0]
+    cam.open()
+    cam.frame_at(0.0)                                    # first touch of the buffers
+    cpu, wall = [], []
+    for t, e, r in zip(ts, poses, rates):
+        pose[:] = [e, r, float(t)]
+        w0, c0 = time.perf_counter(), time.thread_time()
+        cam.frame_at(float(t))
+        cpu.append(time.thread_time() - c0)
+        wall.append(time.perf_counter() - w0)
+    cam.close()
+    out = {"resolution": f"{width}x{height}", "frames": n_frames, "trajectory": "r1-pool, t in [0, 100] s",
+           "in_process_ms_cpu_mean": float(np.mean(cpu) * 1e3), "in_process_ms_cpu_p99": float(np.percentile(cpu, 99) * 1e3),
+           "in_process_ms_wall_mean": float(np.mean(wall) * 1e3)}
+    if process:
+        rp = RenderProcess(camera, pool_map, SimCameraConfig(realtime=False))
+        w0 = time.perf_counter()
+        rp.start()
+        start_s = time.perf_counter() - w0
+        try:
+            rt, ccpu = [], []
+            for k, (t, e, r) in enumerate(zip(ts, poses, rates)):
+                w0 = time.perf_counter()
+                f = rp.render(float(t), e, r, k)
+                rt.append(time.perf_counter() - w0)
+                ccpu.append(f.info["render_cpu_s"])
+        finally:
+            rp.close()
+        out.update({"render_process_start_s": start_s,
+                    "render_process_ms_round_trip_mean": float(np.mean(rt) * 1e3),
+                    "render_process_ms_round_trip_p99": float(np.percentile(rt, 99) * 1e3),
+                    "render_process_ms_child_cpu_mean": float(np.mean(ccpu) * 1e3)})
+    return out
+
+
 def bench_pose(args) -> dict:
     """Benchmark entry point (``liva-fsw bench pose [--quick]``)."""
     import cv2
@@ -183,6 +239,11 @@ def bench_pose(args) -> dict:
     out["r1_mosaic"] = mosaic_accuracy(fps=2.0 if quick else 5.0)
     out["speed_640x480"] = speed(640, 480, n_frames=20 if quick else 40, repeats=1 if quick else 3)
     out["speed_1280x720"] = speed(1280, 720, n_frames=10 if quick else 40, repeats=1 if quick else 2)
+    # the SITL camera twin (daemon_sitl_camera.toml: 320x240, 15 fps): solve and render cost
+    out["speed_320x240"] = speed(320, 240, n_frames=20 if quick else 40, repeats=1 if quick else 3)
+    for w, h in ((640, 480), (320, 240)):
+        out[f"render_{w}x{h}"] = render_speed(w, h, n_frames=10 if quick else 40)
+    out["setup"]["load_average_1min_end"] = os.getloadavg()[0]
     return out
 
 
