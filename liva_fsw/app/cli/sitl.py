@@ -26,6 +26,25 @@ from liva_fsw.app.cli.ranges import bounded
 from liva_fsw.core.constants import KINDS, REFERENCES, SCENARIOS, VEHICLE_SCENARIOS
 
 
+def camera_line(met: dict) -> str:
+    """One line on the position source and the effort: for the camera, fixes, rate, capture ->
+    fix latency, frames replaced while the mapper was busy, render and solve cost."""
+    pos = (met.get("drivers") or {}).get("position") or {}
+    ch = met.get("chatter") or {}
+    eff = (f"chatter {ch['tv_us_per_s_mean']:.0f} us/s per thruster, {100 * ch['at_limit_share_mean']:.0f} % "
+           f"of the time at a rail" if ch else "chatter n/a")
+    stale = f"stale-position events {met.get('stale_position_events', 0)}"
+    if "fix_rate_hz" not in pos:
+        return f"position: not a camera (no fix statistics); {stale}; {eff}"
+    lat = pos.get("latency_s") or {}
+    rate = pos.get("fix_rate_hz")
+    return (f"camera {pos['resolution_px'][0]}x{pos['resolution_px'][1]} at {pos['fps']:g} fps: {pos['fixes']} fixes of "
+            f"{pos['captures']} captures ({rate:.1f} Hz)" if rate else f"camera: {pos.get('fixes', 0)} fixes") + (
+            f", latency median {1e3 * lat['median']:.0f} ms, p99 {1e3 * lat['p99']:.0f} ms" if lat else "") + (
+            f", {pos['dropped']} replaced while the mapper was busy, render {1e3 * pos['render_cpu_mean_s']:.1f} ms CPU "
+            f"({1e3 * pos['render_wall_mean_s']:.1f} ms wall), solve {1e3 * pos['solve_cpu_mean_s']:.1f} ms CPU; {stale}; {eff}")
+
+
 def register(sub) -> None:
     p = sub.add_parser("sitl", help="software in the loop: the daemon's real MAVLink and VN-100 drivers "
                                     "against a simulated ArduSub board (UDP) and VN-100 (pty), or --board: an "
@@ -153,6 +172,7 @@ def run(args) -> int:
         from liva_fsw.app.cli.log import format_metrics
         from liva_fsw.core.constants import DOF_NAMES
         print(format_metrics(met))
+        print(camera_line(met))
         if "inprocess" in out:
             ip = out["inprocess"]
             print("IAE     " + "".join(f"{a:>10}" for a in DOF_NAMES))
