@@ -28,9 +28,9 @@ from __future__ import annotations
 
 import math
 import threading
-from pathlib import Path
 import time
 from collections import deque
+from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
@@ -225,8 +225,9 @@ class SimWorldPoseMapper(PoseMapper):
                 self._busy_deliver = t_cap + self._cfg.latency_s
                 current = epoch == self._epoch
             try:
-                # every captured frame is rendered (the camera's noise stream stays the same
-                # whatever the timing); only those of the current epoch are solved
+                # every frame the worker takes is rendered (in lockstep: every captured frame, so
+                # the camera's noise stream stays the same whatever the timing); only those of the
+                # current epoch are solved
                 frame = self._render(t_cap, eta, eta_dot)
                 if current:
                     if self._solved_epoch != epoch:
