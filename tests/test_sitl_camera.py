@@ -147,8 +147,7 @@ def test_short_realtime_camera_sitl_flies_on_the_mappers_fixes(tmp_path):
     log = tmp_path / "cam.mcap"
     p = _sitl(["--camera", "--scenario", "vehicle-tracking", "--trajectory", "r1-pool",
                "--duration", str(duration), "--json", "--quiet", "--log", str(log)], tmp_path)
-    assert p.returncode in (0, 4) and "Traceback" not in p.stderr, p.stderr[-4000:]
-    assert p.returncode == 0, p.stderr[-3000:]
+    assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr[-4000:]
     m = json.loads(p.stdout)["sitl"]
     pos = m["drivers"]["position"]
     # the position source was the camera through the mapper, rendered in its own process

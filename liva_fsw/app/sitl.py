@@ -377,7 +377,8 @@ class Sitl:
                 continue
             t_ready = time.monotonic() if t_ready is None else t_ready
             if time.monotonic() - t_ready >= self.start_timeout_s:
-                self.no_mission_reason = self._held_reason()
+                self.no_mission_reason = (f"mission not started {self.start_timeout_s:g} s after the daemon was "
+                                          f"ready, mode {d.sm.mode.value}: {self._held_reason()}")
                 d.request_stop(f"no mission: {self.no_mission_reason}")
                 return
 
@@ -388,11 +389,14 @@ class Sitl:
         d = self.daemon
         now = d.clock.now()
         mode = d.sm.mode.value
-        trig = [e for e in d.events if e.get("kind") == "failsafe" and e.get("event") == "triggered"]
+        trig = [e for e in list(d.events) if e.get("kind") == "failsafe" and e.get("event") == "triggered"]
         if trig:
             why = f"held by failsafe {trig[0].get('name')} ({trig[0]['message']})"
         else:
-            healthy, probs = d.health(now)
+            try:
+                healthy, probs = d.health(now)
+            except Exception as exc:      # noqa: BLE001 - drivers already closed: say so, never raise
+                healthy, probs = False, f"health unknown ({type(exc).__name__}: {exc})"
             if healthy:
                 why = f"sensors healthy now but the auto arm/start did not happen (mode {mode})"
             else:
@@ -402,7 +406,10 @@ class Sitl:
                     parts.append(f"{p} (the {name} failsafe's limit)" if name else p)
                 why = "auto arm refused: " + "; ".join(parts)
         pos = d.position
-        fix = pos.latest()
+        try:
+            fix = pos.latest()
+        except Exception:                 # noqa: BLE001 - a closed driver: no fix to speak of
+            fix = None
         detail = []
         if fix is not None:
             detail.append(f"newest position fix {now - fix.t:.2f} s old")
@@ -414,8 +421,7 @@ class Sitl:
             fr = st.get("fix_rate_hz")
             detail.append(f"camera {st.get('fixes', 0)} fixes of {st.get('captures', 0)} captures"
                           + (f" ({fr:.1f} Hz)" if fr else ""))
-        return (f"mission not started {self.start_timeout_s:g} s after the daemon was ready, mode {mode}: {why}"
-                + (" [" + "; ".join(detail) + "]" if detail else ""))
+        return why + (" [" + "; ".join(detail) + "]" if detail else "")
 
     def close(self) -> None:
         for p in (self.vn, self.board, self.monitor):
@@ -437,10 +443,10 @@ class Sitl:
         from liva_fsw.app.cli.log import flight_metrics
         try:
             met = flight_metrics(d.log_path)
-        except ValueError as exc:          # the log holds no mission: say what held it
+        except ValueError:                 # the log holds no mission: say what held it
             if self.no_mission_reason is None:
-                self.no_mission_reason = (f"no mission in the log (stop reason: {d.stop_reason or 'none'}; "
-                                          f"{exc})")
+                self.no_mission_reason = (f"the mission never started: {self._held_reason()} "
+                                          f"(stop reason: {d.stop_reason or 'none'})")
             return None
         pos_stats = d.position.stats() if hasattr(d.position, "stats") else {}
         met.update(stop_reason=d.stop_reason, neutral_confirmed=bool(d.neutral_confirmed),
