@@ -540,7 +540,9 @@ class RenderProcess:
     in the shared-memory buffer; it returns the :class:`~liva_fsw.drivers.frames.Frame`, stamped
     at capture, with ``info`` = ``blackout``, ``render_cpu_s``, ``render_wall_s``.  The process
     is started with ``spawn`` (a fork of a process with threads is unsafe) and exits when the
-    pipe closes, so it never outlives its parent."""
+    pipe closes, so it never outlives its parent.  As with every ``spawn``ed process, a script of
+    your own that uses it (the ``camera-sim`` driver in real time) needs the
+    ``if __name__ == "__main__":`` guard: the child imports the parent's main module."""
 
     def __init__(self, camera: CameraModel, pool_map, config: SimCameraConfig | None = None, *,
                  start_timeout_s: float = RENDER_START_TIMEOUT_S):
