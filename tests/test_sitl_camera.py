@@ -169,3 +169,41 @@ def test_short_realtime_camera_sitl_flies_on_the_mappers_fixes(tmp_path):
     assert pw["finite"] and pw["ticks"] > 100
     assert tm.pwm_min_us <= pw["min"] <= pw["max"] <= tm.pwm_max_us
     assert m["neutral_confirmed"] is True
+
+
+def test_no_mission_reason_names_the_failsafe_that_held_an_armed_vehicle():
+    """The one line when the daemon armed but a failsafe held it before the start (a flight log
+    with no mission): the first failsafe that triggered, with its own reason; else the health
+    checks that kept the auto arm back, with the failsafe whose limit each uses."""
+    from types import SimpleNamespace
+    from liva_fsw.app.daemon.state import Mode
+    from liva_fsw.app.sitl import Sitl
+
+    class Pos:
+        def latest(self):
+            return None
+
+        def no_fix_reason(self):
+            return "no markers detected"
+
+        def stats(self):
+            return {"fixes": 0, "captures": 40, "fix_rate_hz": None}
+
+    events = [{"kind": "transition", "message": "idle -> armed"},
+              {"kind": "failsafe", "event": "triggered", "name": "thruster_link",
+               "message": "failsafe thruster_link triggered: thruster output link lost -> neutral"}]
+    d = SimpleNamespace(events=events, sm=SimpleNamespace(mode=Mode.ABORT), clock=SimpleNamespace(now=lambda: 12.0),
+                        health=lambda now: (False, "position none; thruster link: down"), position=Pos(),
+                        cfg=SimpleNamespace(failsafes={"stale_position": SimpleNamespace(threshold=0.5)}))
+    s = Sitl.__new__(Sitl)
+    s.daemon = d
+    why = s._held_reason()
+    assert why.startswith("held by failsafe thruster_link (failsafe thruster_link triggered: thruster output link lost")
+    assert "position source: no markers detected" in why and "0 fixes of 40 captures" in why
+    assert "\n" not in why
+    events.pop()                                     # no failsafe: the checks that keep the arm back
+    why = s._held_reason()
+    assert why.startswith("auto arm refused: position none (the stale_position failsafe's limit); "
+                          "thruster link: down (the thruster_link failsafe's limit)")
+    d.health = lambda now: (_ for _ in ()).throw(RuntimeError("closed"))
+    assert "health unknown (RuntimeError: closed)" in s._held_reason()   # never raises
