@@ -54,6 +54,13 @@ import numpy as np  # noqa: E402
 from liva_fsw.core.constants import STANDARD_GRAVITY_M_S2  # noqa: E402
 from liva_fsw.sim.vn100 import specific_force_at_rest  # noqa: E402
 
+#: ``liva-fsw sitl`` exit code when no mission was flown (held before it started: the one-line
+#: reason says by which check and why), so there are no mission metrics
+EXIT_NO_MISSION = 4
+#: The daemon's health checks that gate the auto arm, by the failsafe whose threshold they use
+HEALTH_CHECKS = {"IMU": "stale_imu", "position": "stale_position", "thruster link": "thruster_link",
+                 "estimator": None}
+
 
 class BoardActuator:
     """What the simulated board outputs, as the plant's actuator (``SimWorld.set_actuator``).
@@ -87,6 +94,27 @@ class BoardActuator:
                 if ts <= t + 1e-12:
                     return p
         return None
+
+
+class LaunchHold:
+    """The simulated vehicle held at rest at the mission's start pose until the mission starts
+    (a "sensor" of the world: ``_sample_now`` after every physics step), as a vehicle is held at
+    its start point in the water until it is armed and sent.  Without it the vehicle drifts while
+    the daemon boots and arms (it floats ~2 m up in a few seconds at neutral thrust) and the
+    placement at mission start (``[sim] place_at_start``) is a jump of metres, which the ideal
+    position source hides but a camera cannot: its last fix before the jump is of the old place,
+    and the estimator, reset at the start, takes the jump for a velocity."""
+
+    def __init__(self, eta0: np.ndarray):
+        self.eta0 = np.asarray(eta0, float).copy()
+
+    def _sample_now(self, _t: float, world) -> None:
+        if world.t_scenario0 is None:
+            world.plant.eta = self.eta0.copy()
+            world.plant.nu = np.zeros(6)
+
+    def _resample(self, _t: float, _world) -> None:
+        pass
 
 
 class BoardMonitor:
@@ -150,7 +178,7 @@ class Sitl:
                  live: bool = True, live_port: int | None = None,
                  board_url: str | None = None, board_baud: int = 115200, monitor_url: str | None = None,
                  board_params_file: str | None = None,
-                 trajectory: str | None = None):
+                 trajectory: str | None = None, start_timeout_s: float = 60.0):
         self.controller, self.scenario, self.seed = controller, scenario, int(seed)
         self.trajectory = trajectory            # None: the scenario's reference
         self.duration_s = float(duration_s)
@@ -168,6 +196,11 @@ class Sitl:
         self.vn = None
         self.daemon = None
         self.world = None
+        # the mission must have started this long after the daemon is ready (auto arm and start
+        # wait for healthy sensors): otherwise the flight is stopped and says what held it
+        self.start_timeout_s = float(start_timeout_s)
+        self.no_mission_reason: str | None = None
+        self.mission_started = False
         self._tmp = tempfile.mkdtemp(prefix="liva-sitl-")
         self._cmd_log: deque = deque(maxlen=400000)   # (t_mono, t_sensor of the tick's IMU sample, pwm key)
         self._tick_sample = None
@@ -268,10 +301,26 @@ class Sitl:
                                         shared_options=self._thruster_options(), clock=backend.now)
         self.actuator.world = w
         w.set_actuator(self.actuator)
+        self._start_at_reference(w, cfg)
         # the world steps on its own thread from now on (the daemon's loop also catches it up)
         w.start_realtime(threaded=True)
         self._probe(d)
         return d
+
+    def _start_at_reference(self, w, cfg) -> None:
+        """The world's initial condition is the scenario's reference at t = 0 plus its initial
+        error; with ``--trajectory`` the flown reference's start replaces the scenario's (the
+        pool-sized r1-pool starts 0.5 m above r1), and the vehicle is held there until the
+        mission starts (:class:`LaunchHold`)."""
+        from liva_fsw.core.trajectory import reference
+        if cfg.mission.trajectory in ("r1", "r2", "r1-pool", "r2-pool"):
+            r_scen = np.asarray(reference(w.scenario.reference).eval(0.0)[0], float)
+            r_flown = np.asarray(reference(cfg.mission.trajectory).eval(0.0)[0], float)
+            with w.lock:
+                w.rl.eta0 = w.rl.eta0 - r_scen + r_flown
+                w.plant.eta = w.rl.eta0.copy()
+                w.plant.nu = np.zeros(6)
+        w.attach(LaunchHold(w.rl.eta0))
 
     def _probe(self, d) -> None:
         """Record which IMU sample each PWM handed to the MAVLink driver was computed from."""
@@ -304,7 +353,75 @@ class Sitl:
 
     def fly(self) -> int:
         from liva_fsw.app.daemon import run_daemon
-        return run_daemon(self.daemon)
+        done = threading.Event()
+        guard = threading.Thread(target=self._start_guard, args=(done,), name="sitl-start-guard", daemon=True)
+        guard.start()
+        try:
+            return run_daemon(self.daemon)
+        finally:
+            done.set()
+            guard.join(2.0)
+
+    def _start_guard(self, done: threading.Event) -> None:
+        """Stop the daemon when its mission has not started ``start_timeout_s`` after it is ready
+        (the auto arm waits for healthy sensors: a camera that never delivers a fresh fix holds it
+        for ever), with the check that held it as the stop reason."""
+        from liva_fsw.app.daemon.state import Mode
+        d = self.daemon
+        t_ready = None
+        while not done.wait(0.1):
+            if d.sm.mode in (Mode.MISSION,) or d.t_mission0 is not None or d.missions_completed:
+                self.mission_started = True
+                return
+            if not d.ready:
+                continue
+            t_ready = time.monotonic() if t_ready is None else t_ready
+            if time.monotonic() - t_ready >= self.start_timeout_s:
+                self.no_mission_reason = (f"mission not started {self.start_timeout_s:g} s after the daemon was "
+                                          f"ready, mode {d.sm.mode.value}: {self._held_reason()}")
+                d.request_stop(f"no mission: {self.no_mission_reason}")
+                return
+
+    def _held_reason(self) -> str:
+        """Why the mission has not started: the first failsafe that triggered, else the health
+        checks that keep the auto arm back (with the failsafe whose threshold each uses), and the
+        position source's own reason when it has no fix."""
+        d = self.daemon
+        now = d.clock.now()
+        mode = d.sm.mode.value
+        trig = [e for e in list(d.events) if e.get("kind") == "failsafe" and e.get("event") == "triggered"]
+        if trig:
+            why = f"held by failsafe {trig[0].get('name')} ({trig[0]['message']})"
+        else:
+            try:
+                healthy, probs = d.health(now)
+            except Exception as exc:      # noqa: BLE001 - drivers already closed: say so, never raise
+                healthy, probs = False, f"health unknown ({type(exc).__name__}: {exc})"
+            if healthy:
+                why = f"sensors healthy now but the auto arm/start did not happen (mode {mode})"
+            else:
+                parts = []
+                for p in probs.split("; "):
+                    name = next((v for k, v in HEALTH_CHECKS.items() if p.startswith(k)), None)
+                    parts.append(f"{p} (the {name} failsafe's limit)" if name else p)
+                why = "auto arm refused: " + "; ".join(parts)
+        pos = d.position
+        try:
+            fix = pos.latest()
+        except Exception:                 # noqa: BLE001 - a closed driver: no fix to speak of
+            fix = None
+        detail = []
+        if fix is not None:
+            detail.append(f"newest position fix {now - fix.t:.2f} s old")
+        reason = pos.no_fix_reason() if hasattr(pos, "no_fix_reason") else None
+        if reason and (fix is None or now - fix.t > d.cfg.failsafes["stale_position"].threshold):
+            detail.append(f"position source: {reason}")
+        st = pos.stats() if hasattr(pos, "stats") else {}
+        if isinstance(st, dict) and "fix_rate_hz" in st:
+            fr = st.get("fix_rate_hz")
+            detail.append(f"camera {st.get('fixes', 0)} fixes of {st.get('captures', 0)} captures"
+                          + (f" ({fr:.1f} Hz)" if fr else ""))
+        return why + (" [" + "; ".join(detail) + "]" if detail else "")
 
     def close(self) -> None:
         for p in (self.vn, self.board, self.monitor):
@@ -318,19 +435,45 @@ class Sitl:
 
     # -- results -----------------------------------------------------------------------------
     def metrics(self) -> dict | None:
+        """The flight's metrics, or None (``no_mission_reason`` then says why in one line)."""
         d = self.daemon
         if d is None or not d.log_path or not Path(d.log_path).exists():
+            self.no_mission_reason = self.no_mission_reason or "no flight log to compute metrics from"
             return None
         from liva_fsw.app.cli.log import flight_metrics
-        met = flight_metrics(d.log_path)
+        try:
+            met = flight_metrics(d.log_path)
+        except ValueError:                 # the log holds no mission: say what held it
+            if self.no_mission_reason is None:
+                self.no_mission_reason = (f"the mission never started: {self._held_reason()} "
+                                          f"(stop reason: {d.stop_reason or 'none'})")
+            return None
+        pos_stats = d.position.stats() if hasattr(d.position, "stats") else {}
         met.update(stop_reason=d.stop_reason, neutral_confirmed=bool(d.neutral_confirmed),
                    missions_completed=d.missions_completed, timing=d.stats.summary(),
-                   drivers={"attitude": _jsonable(d.attitude.stats()), "thrusters": _jsonable(d.thrusters.stats())},
+                   drivers={"attitude": _jsonable(d.attitude.stats()), "thrusters": _jsonable(d.thrusters.stats()),
+                            "position": _jsonable(pos_stats)},
                    board=({"apply_ticks": self.board.apply_ticks, "rejected_overrides": self.board.rejected_overrides,
                            "overrides_received": len(self.board.override_log)} if self.board is not None else
                           {"external": self.board_url, "monitor": self.monitor.stats() if self.monitor else None}),
                    vn100=_jsonable(self.vn.stats()),
                    failsafe_events=[e["message"] for e in d.events if e.get("kind") == "failsafe"])
+        # effort beside tracking: the chatter figure (TV of PWM per second, time at a rail) and
+        # the range of what the daemon commanded during the mission (at the control rate)
+        from liva_fsw.app.cli.log import flight_chatter, mission_arrays
+        try:
+            a, info = mission_arrays(d.log_path)
+            met["chatter"] = flight_chatter(a, info["metadata"])
+            pwm = np.asarray(a.get("pwm_us"), float)
+            met["mission_pwm_us"] = ({"finite": bool(np.all(np.isfinite(pwm))), "min": float(np.nanmin(pwm)),
+                                      "max": float(np.nanmax(pwm)), "ticks": int(pwm.shape[0])}
+                                     if pwm.ndim == 2 and pwm.size else None)
+        except (ValueError, KeyError) as exc:
+            met["chatter"] = None
+            met["mission_pwm_us"] = None
+            met["chatter_error"] = str(exc)
+        met["stale_position_events"] = sum(1 for e in d.events if e.get("kind") == "failsafe"
+                                           and e.get("name") == "stale_position" and e.get("event") == "triggered")
         return met
 
     def latency(self) -> dict:
