@@ -32,10 +32,13 @@ def _noisy_hold(filter_s: float, T: float = 6.0, dt: float = 1e-3, seed: int = 5
     return np.array(pwm), np.array(u), plant
 
 
-def test_filter_off_by_default_and_in_old_files():
+def test_filter_off_by_default_and_in_old_files(tmp_path):
+    import re
     from liva_fsw.core.controllers import data_path
-    g = load_gains("hybrid", data_path("gains", "vehicle", "hybrid.toml"))   # a file without filter_s
-    assert "filter_s" not in data_path("gains", "vehicle", "hybrid.toml").read_text()
+    old = tmp_path / "old.toml"                                              # a file without filter_s
+    old.write_text(re.sub(r"(?m)^(filter_s|predict_s) = .*\n", "", data_path("gains", "vehicle", "hybrid.toml").read_text()))
+    assert "filter_s" not in old.read_text()
+    g = load_gains("hybrid", old)
     assert np.all(g.G[G_FILTER] == 0.0)
     assert all(g.get(ax, "filter_s") == 0.0 for ax in ("x", "psi"))
     shipped = load_gains("hybrid", scenario="worst-case")                  # the tuned worst case has one
