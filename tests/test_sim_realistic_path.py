@@ -125,7 +125,7 @@ def test_the_paper_scenarios_keep_the_ideal_path():
     assert v.thruster_dynamics and v.esc_rate_hz == 50 and v.imu_rate_hz == 200 and v.camera_rate_hz == 30
     assert v.camera_latency_s == 0.05 and v.camera_stamp == "capture" and v.imu_stamp == "reception"
     assert scenario_gains(v) == "vehicle"
-    assert scenario_gains(load_scenario("vehicle-worst-case")) == "worst-case"
+    assert scenario_gains(load_scenario("vehicle-worst-case")) == "vehicle-worst-case"
 
 
 def test_board_latencies_have_the_measured_median_and_p99():
