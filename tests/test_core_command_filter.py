@@ -37,7 +37,7 @@ def test_filter_off_by_default_and_in_old_files(tmp_path):
     from liva_fsw.core.controllers import data_path
     old = tmp_path / "old.toml"                                              # a file without filter_s
     old.write_text(re.sub(r"(?m)^(filter_s|predict_s) = .*\n", "", data_path("gains", "vehicle", "hybrid.toml").read_text()))
-    assert "filter_s" not in old.read_text()
+    assert not re.search(r"(?m)^filter_s", old.read_text())
     g = load_gains("hybrid", old)
     assert np.all(g.G[G_FILTER] == 0.0)
     assert all(g.get(ax, "filter_s") == 0.0 for ax in ("x", "psi"))
