@@ -216,8 +216,11 @@ def cluster(scheduler: str | None = None, workers: int | None = None, quiet: boo
             client.close()
         return
     n = int(workers or min(2, os.cpu_count() or 1))
+    # CRITICAL: a worker whose heartbeat meets the scheduler already closed at shutdown logs a
+    # traceback at ERROR on a loaded machine; a run's own failure comes back through its future
+    # (run_case reports it as the run's status), so nothing the user needs is lost
     lc = LocalCluster(n_workers=max(1, n), threads_per_worker=1, processes=True, dashboard_address=":0",
-                      silence_logs=logging.ERROR)
+                      silence_logs=logging.CRITICAL)
     client = Client(lc)
     try:
         if not quiet:
