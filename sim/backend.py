@@ -43,8 +43,11 @@ class SimBackend(Backend):
         if not any(getattr(registry.load(role, spec.name), "needs_world", False) for role, spec in specs):
             return                                   # nothing lives in a world: monotonic time
         s = self.sim
+        from liva_fsw.core.constants import REFERENCES
+        traj = self.cfg.mission.trajectory
         self.world = SimWorld(vehicle, seed=s.seed, scenario=s.scenario, physics_dt=s.physics_dt_s,
-                              clock=s.clock, mission_duration_s=mission_duration_s)
+                              clock=s.clock, mission_duration_s=mission_duration_s,
+                              reference=traj if traj in REFERENCES else None)
         self.clock_kind = s.clock
 
     def now(self) -> float:

@@ -26,15 +26,18 @@ class SimWorld:
     it get it as their constructor's ``world=`` (liva_fsw/sim/backend.py)."""
 
     def __init__(self, vehicle, *, seed: int = 1, scenario: str = "tracking", physics_dt: float = 1e-3,
-                 clock: str = "fast", mission_duration_s: float = 120.0):
+                 clock: str = "fast", mission_duration_s: float = 120.0, reference: str | None = None):
         if clock not in ("fast", "realtime"):
             raise ValueError(f"clock must be 'fast' or 'realtime', got {clock!r}")
-        from liva_fsw.core.trajectory import reference
+        from liva_fsw.core.trajectory import reference as reference_of
         from liva_fsw.sim.plant import Plant
         from liva_fsw.sim.scenarios import load_scenario, realise
 
         self.scenario = load_scenario(scenario)
-        r0 = reference(self.scenario.reference).eval(0.0)[0]
+        if reference is not None and reference != self.scenario.reference:
+            # the mission flies another reference (run --trajectory r1-pool): start at its r(0)
+            self.scenario = self.scenario.with_(reference=reference)
+        r0 = reference_of(self.scenario.reference).eval(0.0)[0]
         # one seeded realisation of the scenario (current, noise, uncertainty, disturbances,
         # faults), indexed by mission time: the scenario clock starts with the mission
         self.rl = realise(self.scenario, vehicle.params, vehicle.thruster_names, r0, seed=seed,

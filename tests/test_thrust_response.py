@@ -229,3 +229,4 @@ def test_predict_s_is_a_gain_and_a_tuning_variable(tmp_path):
     f = tmp_path / "g.toml"
     f.write_text(g2.to_toml())
     assert load_gains("hybrid", f).get("psi", "predict_s") == pytest.approx(0.2)
+
