@@ -287,22 +287,9 @@ def _mv_rows(P, F):
 @njit(cache=True, inline="always")
 def _thrust_u(eta, F, P, K_T, tau_ff, u_out):
     """u = J^-T (P F - tau_ff) / K_T of the thrust F (the model's, ``tr_x[:, TR_F]``), into u_out."""
-    a0 = 0.0
-    a1 = 0.0
-    a2 = 0.0
-    a3 = 0.0
-    a4 = 0.0
-    a5 = 0.0
-    for j in range(P.shape[1]):
-        f = F[j]
-        a0 += P[0, j] * f
-        a1 += P[1, j] * f
-        a2 += P[2, j] * f
-        a3 += P[3, j] * f
-        a4 += P[4, j] * f
-        a5 += P[5, j] * f
-    ua = body_to_eta_force_t(eta, (a0 - tau_ff[0], a1 - tau_ff[1], a2 - tau_ff[2], a3 - tau_ff[3],
-                                   a4 - tau_ff[4], a5 - tau_ff[5]))
+    ta = _mv_rows(P, F)
+    ua = body_to_eta_force_t(eta, (ta[0] - tau_ff[0], ta[1] - tau_ff[1], ta[2] - tau_ff[2], ta[3] - tau_ff[3],
+                                   ta[4] - tau_ff[4], ta[5] - tau_ff[5]))
     for i in range(6):
         u_out[i] = ua[i] / K_T[i]
 

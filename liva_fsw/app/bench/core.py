@@ -114,6 +114,15 @@ def _vehicle_step(v, ref, rng, n: int) -> dict:
             g.set(ax, predict_s=0.114)
     pipe = ControlPipeline(v, g, "hybrid", 1e-3)
     pipe.set_thrust_model(v.thrusters.dynamics, 0.004)
+    return _timed_steps(pipe, ref, rng, n, record_every=20,
+                        what="ControlPipeline.step (+ record_applied_pwm every 20th), vehicle gains, "
+                             "thrust model and predictor on")
+
+
+def _timed_steps(pipe, ref, rng, n: int, *, record_every: int, what: str) -> dict:
+    """The daemon's path timed per tick: samples and tick in one compiled call
+    (``ControlPipeline.step``), the applied PWM read back every ``record_every``-th tick."""
+    pwm_to = pipe.record_applied_pwm
     ts = np.empty(n)
     for k in range(n + 2000):
         t = k * 1e-3
@@ -122,16 +131,14 @@ def _vehicle_step(v, ref, rng, n: int) -> dict:
         att, pos = eta[3:].copy(), eta[:3].copy()
         t0 = time.perf_counter()
         o = pipe.step(t, 1e-3, r, t, att, t, pos)
-        if k % 20 == 0:
-            pipe.record_applied_pwm(t, o.pwm_us)
+        if k % record_every == 0:
+            pwm_to(t, o.pwm_us)
         t1 = time.perf_counter()
         if k >= 2000:
             ts[k - 2000] = t1 - t0
     ts *= 1e6
-    return {"ticks": n, "what": "ControlPipeline.step (+ record_applied_pwm every 20th), vehicle gains, "
-                                "thrust model and predictor on",
-            "median_us": round(float(np.median(ts)), 2), "p99_us": round(float(np.percentile(ts, 99)), 2),
-            "max_us": round(float(ts.max()), 1)}
+    return {"ticks": n, "what": what, "median_us": round(float(np.median(ts)), 2),
+            "p99_us": round(float(np.percentile(ts, 99)), 2), "max_us": round(float(ts.max()), 1)}
 
 
 def bench_tick(args) -> dict:
@@ -166,23 +173,8 @@ def bench_tick(args) -> dict:
         if hasattr(pipe, "step"):
             # the daemon's path: samples and tick in one compiled call, the applied PWM read back in one
             pipe = ControlPipeline(v, load_gains(kind), kind, 1e-3)
-            pwm_to = pipe.record_applied_pwm
-            for k in range(n + 2000):
-                t = k * 1e-3
-                r = ref.eval(t)
-                eta = r[0] + rng.normal(0, 0.01, 6)
-                att, pos = eta[3:].copy(), eta[:3].copy()
-                t0 = time.perf_counter()
-                o = pipe.step(t, 1e-3, r, t, att, t, pos)
-                pwm_to(t, o.pwm_us)
-                t1 = time.perf_counter()
-                if k >= 2000:
-                    ts[k - 2000] = t1 - t0
-            ts *= 1e6
-            out[f"{kind}_daemon_step"] = {"ticks": n, "what": "ControlPipeline.step + record_applied_pwm",
-                                          "median_us": round(float(np.median(ts)), 2),
-                                          "p99_us": round(float(np.percentile(ts, 99)), 2),
-                                          "max_us": round(float(ts.max()), 1)}
+            out[f"{kind}_daemon_step"] = _timed_steps(pipe, ref, rng, n, record_every=1,
+                                                      what="ControlPipeline.step + record_applied_pwm")
             if kind == "hybrid":
                 out["hybrid_daemon_step_paced_1kHz"] = _paced_step(pipe, ref, rng, 2000 if args.quick else 5000)
     out["hybrid_vehicle_daemon_step"] = _vehicle_step(v, ref, rng, 5000 if args.quick else 30000)
