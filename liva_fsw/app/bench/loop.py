@@ -25,6 +25,11 @@ back:
   - period error between consecutive ticks that ran; overruns (a pass longer than the period);
   - CPU of the loop thread and of the process.
 
+cyclictest holds a PM QoS CPU latency request of 0 us (``/dev/cpu_dma_latency``) for its run by
+default; the empty loop and the daemon hold the daemon's own (``[daemon] cpu_latency_us``, default
+0 us, ``clock.CpuLatencyRequest``), so the three wake from the same idle states.  Where the device
+cannot be opened, each says so (``cpu_latency``, ``thread``).
+
 Then the daemon at 200 Hz with the best scheduling.  Every section carries the machine's load
 average (1 min) when it started and ended: the machine may be shared, so read the figures with it.
 
@@ -137,10 +142,13 @@ def run_cyclictest(path: str, seconds: float, priority: int, cpus: tuple[int, ..
 
 
 # -- the empty loop ----------------------------------------------------------------------------
-def empty_loop(seconds: float, priority: int, cpus: tuple[int, ...] = (), rate_hz: float = 1000.0) -> dict:
+def empty_loop(seconds: float, priority: int, cpus: tuple[int, ...] = (), rate_hz: float = 1000.0,
+               cpu_latency_us: int = 0) -> dict:
     """The daemon's wait (RealClock.wait_until, its default spin) on its own thread with the same
-    real-time settings and no work: lateness of each wake-up against its absolute deadline."""
-    from liva_fsw.app.daemon.clock import RealClock, realtime_setup
+    real-time settings and no work: lateness of each wake-up against its absolute deadline.  It
+    holds the daemon's default PM QoS CPU latency request (``[daemon] cpu_latency_us``, -1: none)
+    as the daemon and cyclictest do."""
+    from liva_fsw.app.daemon.clock import CpuLatencyRequest, RealClock, realtime_setup
     period = 1.0 / rate_hz
     late: list[float] = []
     skipped = [0]
@@ -148,6 +156,8 @@ def empty_loop(seconds: float, priority: int, cpus: tuple[int, ...] = (), rate_h
 
     def run():
         notes.extend(realtime_setup(priority, cpus))
+        if req is not None:
+            notes.append(req.open())
         clock = RealClock()
         t_next = clock.now() + period
         t_end = t_next + seconds
@@ -160,9 +170,12 @@ def empty_loop(seconds: float, priority: int, cpus: tuple[int, ...] = (), rate_h
             late.append(lt)
             t_next += period
     l0 = _load()
+    req = CpuLatencyRequest(cpu_latency_us) if cpu_latency_us >= 0 else None
     th = threading.Thread(target=run, name="bench-empty-loop")
     th.start()
     th.join()
+    if req is not None:
+        req.close()
     a = np.array(late) * 1e6
     return {"rate_hz": rate_hz, "seconds": seconds, "ticks": len(a), "skipped_deadlines": skipped[0],
             "lateness_us": {"median": _q(a, 50), "p99": _q(a, 99), "max": round(float(a.max()), 1)},
@@ -201,7 +214,7 @@ def daemon_run(rate_hz: float, duration_s: float, tmp: Path, priority: int, cpus
     return {
         "rate_hz": rate_hz, "esc_rate_hz": cfg.esc_rate_hz, "exit_code": code, "wall_s": round(wall, 2),
         "policy": f"SCHED_FIFO {priority}" if priority else "SCHED_OTHER", "control_thread": d.realtime_notes,
-        "other_threads": d.realtime_notes_process,
+        "other_threads": d.realtime_notes_process, "cpu_latency": d.cpu_latency_note,
         "ticks": d.stats.ticks, "deadlines": deadlines,
         "skipped_deadlines": d.stats.skipped, "skipped_pct": round(100 * d.stats.skipped / max(1, deadlines), 3),
         "lateness_us": {"median": _q(late, 50), "p99": _q(late, 99),

@@ -197,6 +197,63 @@ def new_event_loop() -> asyncio.AbstractEventLoop:
     return asyncio.SelectorEventLoop(selectors.SelectSelector())
 
 
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+
+
+class CpuLatencyRequest:
+    """A PM QoS CPU latency request (the kernel's ``/dev/cpu_dma_latency``, Documentation/power/
+    pm_qos_interface.rst): while the file is held open with a 32-bit value ``us`` written to it,
+    no CPU enters an idle state whose exit latency exceeds ``us`` microseconds; closing it (or the
+    process ending) withdraws the request.  cyclictest holds ``0`` for its whole run by default,
+    so a loop compared with it must hold the same request to be compared at all.
+
+    Measured on the development VM (SCHED_FIFO 80, CPU 1, idle machine; ``bench loop``'s empty
+    loop, the daemon's wait with no spin): wake-up lateness p50 / p99 50.8 / 200 us without the
+    request, 20.7 / 39.4 us with 0 us held (cyclictest: 18 / 26 us); with the default 100 us spin,
+    p99 104.6 -> 1.4 us.  The price is power: the CPUs stay in shallow idle states while the
+    daemon flies (on a Pi 4 class board a fraction of a watt beside the thrusters' hundreds).
+
+    ``open()`` never raises: it returns the line saying what was done or why not (the device
+    is root's, 0600, unless a udev rule gives it to the service's group: systemd/)."""
+
+    def __init__(self, us: int, path: str = CPU_LATENCY_DEVICE):
+        self.us = int(us)
+        self.path = path
+        self.fd: int | None = None
+
+    def open(self) -> str:
+        import struct
+        if self.fd is not None:
+            return f"CPU latency request {self.us} us held ({self.path})"
+        try:
+            fd = os.open(self.path, os.O_WRONLY | getattr(os, "O_CLOEXEC", 0))
+        except OSError as exc:
+            return (f"CPU latency request {self.us} us not made ({self.path}: {exc.strerror or exc}): "
+                    "idle states may delay each wake-up (docs/daemon.md, \"Timing\")")
+        try:
+            os.write(fd, struct.pack("=i", self.us))
+        except OSError as exc:
+            os.close(fd)
+            return f"CPU latency request {self.us} us refused ({self.path}: {exc.strerror or exc})"
+        self.fd = fd
+        return f"CPU latency request {self.us} us ({self.path})"
+
+    def close(self) -> None:
+        fd, self.fd = self.fd, None
+        if fd is not None:
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+    def __enter__(self) -> "CpuLatencyRequest":
+        self.note = self.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 def realtime_setup(priority: int = 0, cpus=()) -> list[str]:
     """Real-time settings for the calling thread, each where permitted: timer slack 1 ns,
     SCHED_FIFO at ``priority`` (1..99; 0 leaves the policy alone), affinity to ``cpus`` (empty:

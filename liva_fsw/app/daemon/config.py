@@ -147,6 +147,9 @@ class DaemonConfig:
     rt_priority: int = 0                 # SCHED_FIFO priority of the control thread (0: normal scheduling)
     cpu_affinity: tuple[int, ...] = ()   # CPUs of the control thread (empty: any)
     spin_us: float = 100.0               # busy-wait before each deadline (docs/daemon.md, "Timing")
+    # PM QoS CPU latency request held while a real-time clock flies (clock.CpuLatencyRequest):
+    # no CPU idle state deeper than this [us]; -1: leave the machine's setting alone
+    cpu_latency_us: int = 0
     gains_in_mission: bool = False          # set_gains refused while a mission flies unless true
     gain_change_ratio: float = 2.0          # set_gains: each gain within this factor of the flying set
     # F_hat's model of the thrust (liva_fsw.core.thrust_response): "auto" = the calibration's
@@ -531,6 +534,7 @@ def load_daemon_config(path: str | Path | None = None, *, sim_default: bool = Fa
         rt_priority=d.integer("rt_priority", 0, lo=0, hi=99),
         cpu_affinity=_cpus(d),
         spin_us=d.number("spin_us", 100.0, lo=0.0, hi=1000.0),
+        cpu_latency_us=d.integer("cpu_latency_us", 0, lo=-1, hi=100000),
         gains_in_mission=d.boolean("gains_in_mission", False),
         gain_change_ratio=d.number("gain_change_ratio", 2.0, lo=1.0, hi=100.0),
         thrust_model=d.string("thrust_model", "auto", choices=("auto", "calibration", "none")),

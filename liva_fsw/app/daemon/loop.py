@@ -51,7 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from liva_fsw.app.daemon import commands, mission, snapshot
-from liva_fsw.app.daemon.clock import check_clock, clock_for, new_event_loop, realtime_setup
+from liva_fsw.app.daemon.clock import CpuLatencyRequest, check_clock, clock_for, new_event_loop, realtime_setup
 from liva_fsw.app.daemon.commands import CommandError, CommandIntake
 from liva_fsw.app.daemon.config import DaemonConfig
 from liva_fsw.app.daemon.gate import DeadlineGate
@@ -210,6 +210,8 @@ class Daemon:
         self._ctl_open = False                   # the control thread takes calls (ticking)
         self.realtime_notes: list[str] = []      # what realtime_setup could and could not do
         self.realtime_notes_process: list[str] = []   # ... for the daemon's other threads
+        self.cpu_latency_note = ""                # what the PM QoS CPU latency request got (clock.py)
+        self._cpu_latency: CpuLatencyRequest | None = None
         self.stalls = 0                          # ticks that came a loop_stall threshold late
         self.reinits = 0                         # estimator + observer re-initialisations
         self._fail_since: float | None = None    # the pipeline has failed since (sensors fresh)
@@ -845,6 +847,7 @@ class Daemon:
         try:
             self.notifier.status("starting drivers")
             self._rt_process_setup()
+            self._cpu_latency_setup()
             await self._startup()
             self._transition("booted", "drivers up, neutral confirmed")
             if self.cfg.sim is not None and self.cfg.sim.auto_arm:
@@ -869,7 +872,8 @@ class Daemon:
                          + (f", live view {self.live_url}" if self.live_url else "")
                          + (f"; control thread: {', '.join(self.realtime_notes)}" if self.realtime_notes else "")
                          + (f"; other threads: {', '.join(self.realtime_notes_process)}"
-                            if self.realtime_notes_process else ""))
+                            if self.realtime_notes_process else "")
+                         + (f"; {self.cpu_latency_note}" if self.cpu_latency_note else ""))
             await self._stop_event.wait()
             await self._join_control_loop()
             if self._ctl_error is not None:
@@ -995,7 +999,22 @@ class Daemon:
         notes = realtime_setup(max(1, self.cfg.rt_priority - 10), ())
         self.realtime_notes_process = [n for n in notes if "SCHED_FIFO" in n]
 
+    def _cpu_latency_setup(self) -> None:
+        """On a real-time clock, unless ``cpu_latency_us`` is -1: hold a PM QoS CPU latency
+        request (``/dev/cpu_dma_latency``) until the shut-down, so that no CPU sleeps in an idle
+        state that takes longer than that to leave at the next deadline.  Not permitted is a
+        note, never a failure."""
+        if self.clock.kind != "realtime" or self.cfg.cpu_latency_us < 0:
+            return
+        self._cpu_latency = CpuLatencyRequest(self.cfg.cpu_latency_us)
+        self.cpu_latency_note = self._cpu_latency.open()
+        if self._cpu_latency.fd is None:
+            self._cpu_latency = None
+
     def _rt_process_restore(self) -> None:
+        if self._cpu_latency is not None:
+            self._cpu_latency.close()
+            self._cpu_latency = None
         saved = getattr(self, "_rt_saved", None)
         if saved is not None:
             try:
