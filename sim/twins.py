@@ -233,7 +233,7 @@ class SimThrusters(_Failable, ThrusterOutput):
             if self.fail_mode in ("drop_link", "silence"):
                 self.dropped += 1
                 return
-            self._cmds.append((t + self.latency, pwm_us.copy()))
+            self._cmds.append((t + self.latency, pwm_us))     # (command()'s read-only vector: kept as it is)
             self.n_sent += 1
             if len(self._cmds) > 1000:
                 self._cmds.popleft()

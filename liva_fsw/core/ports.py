@@ -25,7 +25,7 @@ import threading
 import time
 from abc import ABC, ABCMeta, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any, Callable, ClassVar
+from typing import Any, Callable, ClassVar, NamedTuple
 
 import numpy as np
 
@@ -86,13 +86,14 @@ class PositionFix:
 _F64 = np.dtype(np.float64)
 
 
-@dataclass(frozen=True)
-class SentCommand:
+class SentCommand(NamedTuple):
     """A PWM vector that really went out toward the thrusters (the applied command that F_hat,
-    eq. 26, must see), as the thruster driver reports it through :meth:`ThrusterOutput.sent`."""
+    eq. 26, must see), as the thruster driver reports it through :meth:`ThrusterOutput.sent`.
+    (A named tuple: made on the loop's thread at every ESC send, it costs a fifth of a frozen
+    dataclass.)"""
     seq: int                      # 1 for the first transmission, +1 for each one after it
     t: float                      # when it went out, on the driver's clock [s]
-    pwm_us: np.ndarray            # what went out, thruster order [us]
+    pwm_us: np.ndarray            # what went out, thruster order [us] (read-only)
 
 
 class Driver(ABC, metaclass=_DriverMeta):
@@ -269,31 +270,39 @@ class ThrusterOutput(Driver):
         return np.array(vals, dtype=float)
 
     def command(self, pwm_us) -> np.ndarray:
-        """Hand a PWM vector to the board (non-blocking); returns the sanitized vector handed on."""
+        """Hand a PWM vector to the board (non-blocking); returns the sanitized vector handed on.
+        That vector is a fresh array made read-only here, so that ``_send``, :meth:`sent` and
+        ``last_commanded`` can all keep it without a copy of their own."""
         out = self.sanitize(pwm_us)
+        out.flags.writeable = False
         self.last_commanded = out
         self._send(out)
         if not self.transmits_on_schedule:
-            self._record_sent(out)
+            self._record_sent(out, owned=True)
         return out
 
     def sent(self) -> SentCommand | None:
         """The newest PWM vector that really went out, and when (None before the first)."""
         return self._sent
 
-    def _record_sent(self, pwm_us: np.ndarray, t: float | None = None) -> None:
-        """Note a transmission (any thread): ``pwm_us`` went out at ``t`` (default: now)."""
+    def _record_sent(self, pwm_us: np.ndarray, t: float | None = None, *, owned: bool = False) -> None:
+        """Note a transmission (any thread): ``pwm_us`` went out at ``t`` (default: now).
+        ``owned``: ``pwm_us`` is :meth:`command`'s own read-only vector, kept as it is; any other
+        vector is copied (and the copy made read-only), so nobody can edit what was sent."""
+        if not owned:
+            pwm_us = np.array(pwm_us, dtype=float)
+            pwm_us.flags.writeable = False
+        tt = self.clock() if t is None else float(t)
         with self._sent_lock:
-            seq = 1 if self._sent is None else self._sent.seq + 1
-            self._sent = SentCommand(seq, self.clock() if t is None else float(t),
-                                     np.array(pwm_us, dtype=float))     # its own copy: nobody edits it
+            prev = self._sent
+            self._sent = SentCommand(1 if prev is None else prev.seq + 1, tt, pwm_us)
 
     def neutral(self) -> np.ndarray:
         return self.command(self.pwm_neutral)
 
     @abstractmethod
     def _send(self, pwm_us: np.ndarray) -> None:
-        """Queue a validated PWM vector for output."""
+        """Queue a validated PWM vector for output (read-only and the driver's to keep)."""
 
     def output(self) -> np.ndarray | None:
         """The PWM the board reports it is outputting, or None if it reports nothing."""
