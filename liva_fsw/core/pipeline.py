@@ -28,7 +28,9 @@ The output array's rows are named by ``OUT_ROWS`` and addressed only through the
 constants below (module-level ints are compile-time constants in numba).  From Python,
 numba types a namedtuple argument in Python (about 0.3 us per field and call) but a plain tuple in
 C, so :class:`ControlPipeline` hands the state over as plain tuples to ``_tick_t``, ``_push_t``
-and ``_record_applied_t``, which rebuild the named tuples inside compiled code.
+and ``_record_applied_t``, which rebuild the named tuples inside compiled code.  The daemon's
+step (``_step_a``) takes even fewer: the state lives in two arrays, the "arena", that the named
+tuples' arrays are views of (see ``_arena_build``).
 """
 from __future__ import annotations
 
@@ -367,20 +369,140 @@ def _push_finite(est, g, t, y, w6):
     return push_sample_kernel(est, g, t, y, w6)
 
 
+# -- the arena: the daemon's step with the state in two arrays ----------------------------------
+# numba unboxes every array argument of a call from Python (about 0.15 us each on the development
+# machine): the step's state as tuples of arrays would be 43 of them.  ControlPipeline keeps the state the step touches in one
+# float64 and one int64 array instead (the "arena"), the named tuples' arrays being views into
+# them, and _step_a rebuilds those views inside compiled code from the layout table at the head
+# of the int arena (row k: offset, then up to three dimensions; a scalar is one float at its
+# offset).  The rows, in order:
+A_TB, A_YB, A_META, A_ES, A_WT, A_WH, A_WMETA, A_WIN, A_TR_X, A_TR_T, A_TR_F, A_TR_META = range(12)
+A_OBS, A_K1, A_K2 = 12, 13, 14
+A_VP = 15                     # 11 rows: vehicle.params.pack(), as _VP_KINDS says
+A_THRUST_N, A_PWM, A_LENGTH, A_PWM_MIN, A_PWM_NEUTRAL, A_PWM_MAX = 26, 27, 28, 29, 30, 31
+A_CSTATE, A_OUT, A_W6, A_REC_PWM, A_THRUST = 32, 33, 34, 35, 36
+A_ROWS = 37
+_VP_KINDS = ("f2", "f2", "f2", "f2", "f1", "f1", "s", "s", "f1", "f1", "s")
+
+
+@njit(cache=True, inline="always")
+def _af1(F, L, k):
+    o = L[k, 0]
+    return F[o:o + L[k, 1]]
+
+
+@njit(cache=True, inline="always")
+def _af2(F, L, k):
+    o, a, b = L[k, 0], L[k, 1], L[k, 2]
+    return F[o:o + a * b].reshape((a, b))
+
+
+@njit(cache=True, inline="always")
+def _af3(F, L, k):
+    o, a, b, c = L[k, 0], L[k, 1], L[k, 2], L[k, 3]
+    return F[o:o + a * b * c].reshape((a, b, c))
+
+
+@njit(cache=True, inline="always")
+def _ai1(I, L, k):
+    o = L[k, 0]
+    return I[o:o + L[k, 1]]
+
+
+@njit(cache=True, inline="always")
+def _ai2(I, L, k):
+    o, a, b = L[k, 0], L[k, 1], L[k, 2]
+    return I[o:o + a * b].reshape((a, b))
+
+
 @njit(cache=True)
-def _step_t(t, dt, ref, est, ctl, obs, alloc, thr, out, hold, ta, ya, tp, yp, th, yh, w6):
-    """The daemon's tick in one call: push the new samples (attitude ``ya`` stamped ``ta``,
-    position ``yp`` at ``tp``, then a held position ``yh`` at ``th``; a NaN stamp: none), then
-    :func:`tick_kernel`.  Plain tuples in (see the module docstring)."""
-    e = EstimatorState(*est)
+def _step_a(t, dt, ref, F, I, G, int_limit, use_ff, alloc, hold, ta, ya, tp, yp, th, yh, rt):
+    """The daemon's tick in one call, on the arena (``F``, ``I``; 14 arrays unboxed instead of
+    43): first the applied PWM sent at ``rt`` that :meth:`ControlPipeline.defer_applied_pwm`
+    held back (the arena's ``A_REC_PWM`` row; NaN: none), exactly what
+    :func:`_record_applied_pwm_t` would have done right after the send (nothing touched the state
+    in between); then push the new samples (attitude ``ya`` stamped ``ta``, position ``yp`` at
+    ``tp``, then a held position ``yh`` at ``th``; a NaN stamp: none); then :func:`tick_kernel`."""
+    L = I[:4 * A_ROWS].reshape((A_ROWS, 4))
+    e = EstimatorState(_af2(F, L, A_TB), _af3(F, L, A_YB), _ai2(I, L, A_META), _af2(F, L, A_ES),
+                       _af1(F, L, A_WT), _af3(F, L, A_WH), _ai1(I, L, A_WMETA), _af1(F, L, A_WIN),
+                       _af2(F, L, A_TR_X), _af1(F, L, A_TR_T), _af2(F, L, A_TR_F), _ai1(I, L, A_TR_META))
+    vp = (_af2(F, L, A_VP), _af2(F, L, A_VP + 1), _af2(F, L, A_VP + 2), _af2(F, L, A_VP + 3),
+          _af1(F, L, A_VP + 4), _af1(F, L, A_VP + 5), F[L[A_VP + 6, 0]], F[L[A_VP + 7, 0]],
+          _af1(F, L, A_VP + 8), _af1(F, L, A_VP + 9), F[L[A_VP + 10, 0]])
+    obs = ObserverState(_af2(F, L, A_OBS), _af2(F, L, A_K1), _af2(F, L, A_K2), vp)
+    thr = ThrusterGrid(_af2(F, L, A_THRUST_N), _af2(F, L, A_PWM), _ai1(I, L, A_LENGTH),
+                       F[L[A_PWM_MIN, 0]], F[L[A_PWM_NEUTRAL, 0]], F[L[A_PWM_MAX, 0]])
+    cstate = _af2(F, L, A_CSTATE)
+    out = _af2(F, L, A_OUT)
+    w6 = _af1(F, L, A_W6)
+    a = Allocation(*alloc)
+    if rt == rt:
+        rpwm = _af1(F, L, A_REC_PWM)
+        finite = True
+        for i in range(rpwm.shape[0]):
+            if not np.isfinite(rpwm[i]):
+                finite = False
+        if finite:
+            thrust = _af1(F, L, A_THRUST)
+            grid_pwm_to_force(thr, rpwm, thrust)
+            _record_core(rt, thrust, e.wt, e.wh, e.wmeta, e.tr_x, e.tr_t, e.tr_f, e.tr_meta, cstate, a.P, a.K_T, out)
     if ta == ta:
         _push_finite(e, 1, ta, ya, w6)
     if tp == tp:
         _push_finite(e, 0, tp, yp, w6)
     if th == th:
         _push_finite(e, 0, th, yh, w6)
-    return tick_kernel(t, dt, ref, e, ControllerState(*ctl), ObserverState(*obs), Allocation(*alloc),
-                       ThrusterGrid(*thr), out, hold)
+    return tick_kernel(t, dt, ref, e, ControllerState(G, cstate, int_limit, use_ff), obs, a, thr, out, hold)
+
+
+def _arena_build(items):
+    """``items``: (kind, value) in row order, kind "f1"/"f2"/"f3" (float64 arrays), "i1"/"i2"
+    (int64 arrays) or "s" (a float).  Returns (F, I, views): the arenas with the values copied in
+    (each array's offset a multiple of 8 elements: 64-byte rows) and, per item, its view in the
+    arena (a float for "s")."""
+    n_f = n_i = 0
+    rows = []
+    for kind, v in items:
+        if kind == "s":
+            rows.append((n_f, 0, 0, 0))
+            n_f += 8
+            continue
+        a = np.asarray(v)
+        want = np.float64 if kind[0] == "f" else np.int64
+        if a.dtype != want or a.ndim != int(kind[1]):
+            raise ValueError(f"arena: {kind} item with dtype {a.dtype} and shape {a.shape}")
+        dims = tuple(a.shape) + (0,) * (3 - a.ndim)
+        size = int(a.size)
+        if kind[0] == "f":
+            rows.append((n_f,) + dims)
+            n_f += -(-size // 8) * 8
+        else:
+            rows.append((None,) + dims)           # int offsets after the layout table
+            n_i += -(-size // 8) * 8
+    head = -(-4 * len(rows) // 8) * 8
+    F = np.zeros(max(n_f, 8))
+    I = np.zeros(head + max(n_i, 8), dtype=np.int64)
+    L = I[:4 * len(rows)].reshape((len(rows), 4))
+    o_i = head
+    views = []
+    for k, ((kind, v), row) in enumerate(zip(items, rows)):
+        if kind == "s":
+            F[row[0]] = float(v)
+            L[k] = row
+            views.append(float(v))
+            continue
+        a = np.asarray(v)
+        if kind[0] == "f":
+            L[k] = row
+            view = F[row[0]:row[0] + a.size].reshape(a.shape)
+        else:
+            L[k] = (o_i,) + row[1:]
+            view = I[o_i:o_i + a.size].reshape(a.shape)
+            o_i += -(-int(a.size) // 8) * 8
+        view[...] = a
+        views.append(view)
+    return F, I, views
 
 
 @njit(cache=True)
@@ -450,12 +572,40 @@ class ControlPipeline:
         self._w6 = np.zeros(6)
         self._z3 = np.zeros(3)
         self._thrust = np.zeros(vehicle.allocator.P.shape[1])
+        self._rec_pwm = np.zeros(vehicle.allocator.P.shape[1])   # defer_applied_pwm's held PWM
+        self._rec_t = math.nan                                   # ... and its time (NaN: none held)
+        self._arena()
         self._est_t, self._obs_t, self._thr_t = tuple(self.est), tuple(self.observer), tuple(self.thr)
         self._t_last: float | None = None
         # the longest step a tick integrates (observer, integrals): a late tick (a stalled loop)
         # is capped here, so one stall cannot throw the observer's explicit Euler step out of its
         # stable range; the daemon treats the stall itself as a fault (reset, failsafe)
         self.max_dt = max(self.dt, min(10.0 * self.dt, 0.05))
+
+    def _arena(self) -> None:
+        """Move the state :func:`_step_a` touches into the arena (``self._F``, ``self._I``): the
+        named tuples, ``cstate``, ``out`` and the scratch vectors become views into it, so every
+        other entry point keeps working on the same memory.  The vehicle's parameter pack must
+        have the shape ``_VP_KINDS`` describes (checked: a change there must change _step_a)."""
+        vp = self.vp
+        kinds = tuple("s" if not isinstance(x, np.ndarray) else f"f{x.ndim}" for x in vp)
+        if kinds != _VP_KINDS:
+            raise ValueError(f"vehicle.params.pack() is {kinds}, the arena expects {_VP_KINDS}")
+        e, o, g = self.est, self.observer, self.thr
+        items = [("f2", e.tb), ("f3", e.yb), ("i2", e.meta), ("f2", e.es), ("f1", e.wt), ("f3", e.wh),
+                 ("i1", e.wmeta), ("f1", e.win), ("f2", e.tr_x), ("f1", e.tr_t), ("f2", e.tr_f), ("i1", e.tr_meta),
+                 ("f2", o.obs), ("f2", o.K1), ("f2", o.K2)]
+        items += list(zip(_VP_KINDS, vp))
+        items += [("f2", g.thrust_n), ("f2", g.pwm_us), ("i1", np.asarray(g.length, dtype=np.int64)),
+                  ("s", g.pwm_min_us), ("s", g.pwm_neutral_us), ("s", g.pwm_max_us),
+                  ("f2", self.cstate), ("f2", self.out), ("f1", self._w6), ("f1", self._rec_pwm), ("f1", self._thrust)]
+        assert len(items) == A_ROWS
+        self._F, self._I, v = _arena_build(items)
+        self.est = EstimatorState(*v[:12])
+        self.vp = tuple(v[A_VP:A_VP + 11])
+        self.observer = ObserverState(v[A_OBS], v[A_K1], v[A_K2], self.vp)
+        self.thr = ThrusterGrid(*v[A_THRUST_N:A_PWM_MAX + 1])
+        self.cstate, self.out, self._w6, self._rec_pwm, self._thrust = v[A_CSTATE:A_THRUST + 1]
 
     # -- the kernel state ----------------------------------------------------------------
     @property
@@ -469,6 +619,7 @@ class ControlPipeline:
         return self.observer.obs
 
     def controller(self) -> ControllerState:
+        self.flush_applied()
         g = self.gains
         return ControllerState(g.G, self.cstate, float(g.integral_limit), bool(g.use_current_feedforward))
 
@@ -489,6 +640,7 @@ class ControlPipeline:
         calibration file's ``vehicle.thrusters.dynamics``) and ``latency_s`` the board path's
         latency from send to output; ``None`` turns it off (the command is the force: the paper's
         thrusters).  The model restarts from zero thrust."""
+        self.flush_applied()
         configure_thrust_response(self.est.tr_x, self.est.tr_meta, dynamics, latency_s)
 
     @property
@@ -499,6 +651,7 @@ class ControlPipeline:
         self.vehicle.allocator.set_capacity(capacity)
 
     def reset(self, t: float | None = None, eta_meas=None) -> None:
+        self.flush_applied()
         est_reset(self.est.meta, self.est.es)
         self.est.wmeta[:] = 0
         # (the thrust model is not reset: it follows the thrusters, which keep what was sent)
@@ -515,6 +668,7 @@ class ControlPipeline:
         neutral).  The command history behind F_hat (eq. 26) then holds that command until the
         next call.  Must follow the tick at time t.  (``record_applied_kernel``, which the
         simulator calls at every slot with its wire's PWM read back through the table.)"""
+        self.flush_applied()
         F = np.asarray(thrust_n, dtype=float)
         if F.shape != (self.vehicle.allocator.P.shape[1],):
             return
@@ -525,6 +679,7 @@ class ControlPipeline:
         """Clear the controller's and the observer's states (integrals, previous command,
         current estimate) but keep the estimator's samples and the command history they are
         paired with, so the next tick starts from fresh control states on valid estimates."""
+        self.flush_applied()
         self.cstate[:] = 0.0
         self.observer.obs[:] = 0.0
         self._t_last = None
@@ -537,6 +692,7 @@ class ControlPipeline:
         return self._push(1, t, euler)
 
     def _push(self, g: int, t: float, sample) -> bool:
+        self.flush_applied()
         v = np.asarray(sample, dtype=float)
         if v.shape != (3,) or not np.all(np.isfinite(v)) or not np.isfinite(t):
             return False
@@ -550,6 +706,7 @@ class ControlPipeline:
     def tick(self, t: float, ref, eta_meas=None, dt: float | None = None, hold: bool = False) -> TickOutput:
         """Compute the command for time t.  With ``hold=True`` the command is not assumed to reach
         the thrusters: call ``record_applied`` with what was really sent (see there)."""
+        self.flush_applied()
         if eta_meas is not None:
             self.push_eta(t, eta_meas)
         if dt is None:
@@ -575,17 +732,44 @@ class ControlPipeline:
         arrays and ``ref`` a (3, 6) float64 array (the caller checks the types; a non-finite
         sample is not pushed, a non-finite reference makes the tick not ok, with neutral PWM)."""
         z = self._z3
-        ok = _step_t(t, dt, ref, self._est_t, self._ctl_t(), self._obs_t,
-                     self.vehicle.allocator.arrays() + (self.K_T,), self._thr_t, self.out, hold,
+        rt = self._rec_t
+        self._rec_t = math.nan
+        g = self.gains
+        ok = _step_a(t, dt, ref, self._F, self._I, g.G, float(g.integral_limit), bool(g.use_current_feedforward),
+                     self.vehicle.allocator.arrays() + (self.K_T,), hold,
                      att_t, z if att is None else att, pos_t, z if pos is None else pos,
-                     hold_t, z if hold_xyz is None else hold_xyz, self._w6)
+                     hold_t, z if hold_xyz is None else hold_xyz, rt)
         if ok:
             self._t_last = t
         return TickOutput(ok, self.out.copy())
 
+    def defer_applied_pwm(self, t: float, pwm_us: np.ndarray) -> None:
+        """:meth:`record_applied_pwm` of ``pwm_us`` sent at ``t``, done at the start of the next
+        :meth:`step`'s compiled call instead of in a call of its own (one call from Python fewer
+        per ESC send: about 5 us on the development machine).  The result is the same: every
+        other method that reads or changes the state the record touches does a held record
+        first (:meth:`flush_applied`), and a second one held before a step does the first."""
+        if self._rec_t == self._rec_t:
+            self.flush_applied()
+        if pwm_us.shape != self._rec_pwm.shape:
+            pwm_us = np.ascontiguousarray(pwm_us, dtype=float)
+            if pwm_us.shape != self._rec_pwm.shape:
+                return
+        self._rec_pwm[:] = pwm_us
+        self._rec_t = float(t)
+
+    def flush_applied(self) -> None:
+        """Do the record :meth:`defer_applied_pwm` holds, now (nothing if none is held)."""
+        rt = self._rec_t
+        if rt == rt:
+            self._rec_t = math.nan
+            self.record_applied_pwm(rt, self._rec_pwm)
+
     def record_applied_pwm(self, t: float, pwm_us: np.ndarray) -> bool:
         """:meth:`record_applied` of the PWM that went out (a float64 vector, one per thruster),
         read back through the calibration table in the same compiled call."""
+        if self._rec_t == self._rec_t:
+            self.flush_applied()
         if pwm_us.shape != self._thrust.shape or pwm_us.dtype != np.float64:
             pwm_us = np.ascontiguousarray(pwm_us, dtype=float)
             if pwm_us.shape != self._thrust.shape:

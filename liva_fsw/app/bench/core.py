@@ -33,7 +33,16 @@ def bench_daemon_tick(args) -> dict:
                     log=dataclasses.replace(cfg.log, dir=str(tmp)))
     l0 = round(os.getloadavg()[0], 2)
     d = Daemon(cfg, backend=SimBackend(cfg), log_path=tmp / "t.mcap", record_timing=True, quiet=True)
-    code = run_daemon(d)
+    # the daemon holds its PM QoS CPU latency request on a real-time clock (the vehicle's); the
+    # fast clock here stands in for the work alone, so the run holds the same request
+    from liva_fsw.app.daemon.clock import CpuLatencyRequest
+    req = CpuLatencyRequest(cfg.cpu_latency_us) if cfg.cpu_latency_us >= 0 else None
+    latency_note = req.open() if req is not None else "none ([daemon] cpu_latency_us = -1)"
+    try:
+        code = run_daemon(d)
+    finally:
+        if req is not None:
+            req.close()
     a = np.array(d.stats.all_cmp) * 1e6
     c = np.array(d.stats.all_cpu) * 1e6
 
@@ -43,7 +52,7 @@ def bench_daemon_tick(args) -> dict:
                 "over_100us_pct": round(100 * float(np.mean(x > 100.0)), 2)} if x.size else {}
     return {"exit_code": code, "ticks": int(a.size), "log": True, "telemetry": True, "clock": "fast",
             "what": "the loop's whole pass per tick: tick, log record, telemetry hand-off, commands",
-            "tick_us": q(a), "tick_cpu_us": q(c),
+            "tick_us": q(a), "tick_cpu_us": q(c), "cpu_latency": latency_note,
             "note": "tick_us is wall time (perf_counter); tick_cpu_us the loop thread's own CPU time over the "
                     "same pass (thread_time): the difference is what the machine's other threads and jobs took",
             "load_avg_1min_before": l0, "machine": _machine()}
@@ -93,7 +102,7 @@ def _paced_step(pipe, ref, rng, n: int) -> dict:
         att, pos = eta[3:].copy(), eta[:3].copy()
         t0 = time.perf_counter()
         o = pipe.step(t, 1e-3, r, t, att, t, pos)
-        pipe.record_applied_pwm(t, o.pwm_us)
+        pipe.defer_applied_pwm(t, o.pwm_us)
         t1 = time.perf_counter()
         if k >= 500:
             ts[k - 500] = t1 - t0
@@ -115,14 +124,15 @@ def _vehicle_step(v, ref, rng, n: int) -> dict:
     pipe = ControlPipeline(v, g, "hybrid", 1e-3)
     pipe.set_thrust_model(v.thrusters.dynamics, 0.004)
     return _timed_steps(pipe, ref, rng, n, record_every=20,
-                        what="ControlPipeline.step (+ record_applied_pwm every 20th), vehicle gains, "
+                        what="ControlPipeline.step (+ defer_applied_pwm every 20th), vehicle gains, "
                              "thrust model and predictor on")
 
 
 def _timed_steps(pipe, ref, rng, n: int, *, record_every: int, what: str) -> dict:
     """The daemon's path timed per tick: samples and tick in one compiled call
-    (``ControlPipeline.step``), the applied PWM read back every ``record_every``-th tick."""
-    pwm_to = pipe.record_applied_pwm
+    (``ControlPipeline.step``), the applied PWM read back every ``record_every``-th tick (as the
+    daemon's Output does: held by ``defer_applied_pwm``, done in the next step's call)."""
+    pwm_to = pipe.defer_applied_pwm
     ts = np.empty(n)
     for k in range(n + 2000):
         t = k * 1e-3
@@ -174,7 +184,7 @@ def bench_tick(args) -> dict:
             # the daemon's path: samples and tick in one compiled call, the applied PWM read back in one
             pipe = ControlPipeline(v, load_gains(kind), kind, 1e-3)
             out[f"{kind}_daemon_step"] = _timed_steps(pipe, ref, rng, n, record_every=1,
-                                                      what="ControlPipeline.step + record_applied_pwm")
+                                                      what="ControlPipeline.step + defer_applied_pwm")
             if kind == "hybrid":
                 out["hybrid_daemon_step_paced_1kHz"] = _paced_step(pipe, ref, rng, 2000 if args.quick else 5000)
     out["hybrid_vehicle_daemon_step"] = _vehicle_step(v, ref, rng, 5000 if args.quick else 30000)

@@ -27,8 +27,8 @@ class Output:
 
     ``thrusters``: the output driver; ``pipe``: the flight pipeline (``record_applied``);
     ``table``: PWM -> thrust [N] (the calibration table), or None for the pipeline's own
-    calibration table read back in the same compiled call (``record_applied_pwm``: what the
-    daemon uses); ``esc_period``: the driver's slot [s]."""
+    calibration table read back in a compiled call (``defer_applied_pwm``, what the daemon uses:
+    the record is done at the start of the next tick's call); ``esc_period``: the driver's slot [s]."""
 
     def __init__(self, thrusters, pipe, table, esc_period: float, ring: int = 64):
         self.thrusters = thrusters
@@ -66,8 +66,8 @@ class Output:
         s = self.thrusters.sent()
         if s is not None and s.seq != self._seq_seen:
             self._seq_seen = s.seq
-            if self.table is None:
-                self.pipe.record_applied_pwm(now, s.pwm_us)
+            if self.table is None:              # done at the start of the next step's call
+                self.pipe.defer_applied_pwm(now, s.pwm_us)
             else:
                 self.pipe.record_applied(now, self.table(s.pwm_us))
 
