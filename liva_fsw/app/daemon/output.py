@@ -14,12 +14,43 @@ import math
 import time
 
 import numpy as np
+from numba import njit
 
 from liva_fsw.core.ports import NEUTRAL_TOL_US
 
 LINK_CHECK_PERIOD_S = 0.05      # how often the board's reported output is compared
 RECENT_S = 0.5                  # the board's output must match a command of the last RECENT_S
 MATCH_US = NEUTRAL_TOL_US        # ... to within this many microseconds per channel
+
+
+@njit(cache=True)
+def board_matches(out, ring, ring_t, t_recent, match_us) -> int:
+    """The board's reported ``out`` against the commands sent (``ring`` rows, sent at
+    ``ring_t``): 1 when it equals, to ``match_us`` on every channel, one of the commands sent
+    after ``t_recent`` (or, when none was, the newest command); 0 when it equals none of them;
+    -1 when ``out`` has a channel that is not finite (garbage).  Compiled: on numpy's small-array
+    calls this took about 55 us, every 50 ms, on the loop's thread."""
+    n = out.shape[0]
+    for i in range(n):
+        if not np.isfinite(out[i]):
+            return -1
+    any_recent = False
+    newest = -1
+    for k in range(ring_t.shape[0]):
+        if ring_t[k] > t_recent:
+            any_recent = True
+        if newest < 0 or ring_t[k] > ring_t[newest]:
+            newest = k
+    for k in range(ring_t.shape[0]):
+        if (any_recent and ring_t[k] > t_recent) or (not any_recent and ring_t[k] == ring_t[newest]):
+            ok = True
+            for i in range(n):
+                if not abs(ring[k, i] - out[i]) <= match_us:
+                    ok = False
+                    break
+            if ok:
+                return 1
+    return 0
 
 
 class Output:
@@ -39,6 +70,7 @@ class Output:
         self.next_esc = -math.inf
         self._ring = np.tile(self.neutral, (ring, 1))
         self._ring_t = np.full(ring, -math.inf)
+        board_matches(self.neutral, self._ring, self._ring_t, 0.0, MATCH_US)   # loaded now, not in a tick
         self._i = 0
         self._seq_seen = None
         self.link_ok = True
@@ -85,14 +117,13 @@ class Output:
         if out is None:
             self.link_ok, self.link_detail = False, "board reports no output"
             return
-        out = np.asarray(out, dtype=float)
-        if out.shape != self.neutral.shape or not np.all(np.isfinite(out)):
+        out = np.ascontiguousarray(out, dtype=float)
+        m = board_matches(out, self._ring, self._ring_t, now - RECENT_S, MATCH_US) \
+            if out.shape == self.neutral.shape else -1
+        if m < 0:
             self.link_ok, self.link_detail = False, "board reports garbage output"
             return
-        recent = self._ring_t > now - RECENT_S
-        if not recent.any():
-            recent = self._ring_t == self._ring_t.max()
-        if not np.any(np.all(np.abs(self._ring[recent] - out) <= MATCH_US, axis=1)):
+        if m == 0:
             self.link_ok, self.link_detail = False, "board output differs from every recent command"
             return
         self.link_ok, self.link_detail = True, ""
