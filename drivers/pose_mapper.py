@@ -127,6 +127,7 @@ class PoseMapper(PositionSource):
                     self._reason = "end of recording"
                     self._stop.wait(0.1)
                 continue
+            self._stand_aside()            # (the frame carries its capture time)
             self.process(frame)
 
     def process(self, frame: Frame) -> SolveResult:

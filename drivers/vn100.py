@@ -283,7 +283,8 @@ class Vn100(AttitudeSource):
                 continue
             if not data:
                 continue
-            t = self.clock()
+            t = self.clock()               # stamped at reception, then out of the loop's way
+            self._stand_aside()
             self._handle(self.parser.feed(data), t)
 
     def _reconnect(self) -> None:

@@ -36,7 +36,12 @@ class MavLink:
     """One MAVLink connection to one board: heartbeats both ways, board identity, link health,
     message dispatch, stream requests; parameter access through :attr:`params`.  Owns an I/O
     thread (connects, reads, dispatches) and a service thread (our HEARTBEAT, streams, the
-    drivers' service hooks); :meth:`send` never blocks (``transport.py``)."""
+    drivers' service hooks); :meth:`send` never blocks (``transport.py``).
+
+    ``deadline_gate``: the control loop's (``Driver.set_deadline_gate``, handed on by the thruster
+    driver); the I/O thread waits on it after stamping what it read and before parsing it."""
+
+    deadline_gate = None
 
     def __init__(self, url: str, baud: int, *, sysid: int, compid: int, clock,
                  link_timeout_s: float, heartbeat_timeout_s: float, target_system: int | None = None):
@@ -295,6 +300,9 @@ class MavLink:
             if not data:
                 continue
             t = self.clock()               # stamp at reception
+            gate = self.deadline_gate
+            if gate is not None:           # then out of the control loop's way (gate.py)
+                gate.wait()
             try:
                 msgs = self.mav.parse_buffer(data) or []
             except Exception as exc:       # pymavlink raises on some malformed input

@@ -228,6 +228,8 @@ class MavlinkThrusters(ThrusterOutput):
             phases[name] = round(time.monotonic() - t0, 3)
             return time.monotonic()
         self.link = acquire_link(self.cfg, self.clock)
+        if self.deadline_gate is not None:
+            self.link.deadline_gate = self.deadline_gate
         try:
             t0 = time.monotonic()
             self.link.wait_board(self.cfg["connect_timeout_s"])
@@ -475,6 +477,13 @@ class MavlinkThrusters(ThrusterOutput):
         if self.link is None:
             raise DriverError("mavlink: restore_params() needs an open connection")
         return self.board_params.restore(self.link)
+
+    def set_deadline_gate(self, gate) -> None:
+        """The loop's gate, for the link's I/O thread too (the thread that parses what the
+        board sends)."""
+        super().set_deadline_gate(gate)
+        if self.link is not None:
+            self.link.deadline_gate = gate
 
     # -- hot path --------------------------------------------------------------------------------
     def _send(self, pwm_us: np.ndarray) -> None:

@@ -105,12 +105,28 @@ class Driver(ABC, metaclass=_DriverMeta):
     ``rate_hx``), like every other configuration key."""
 
     role: ClassVar[str] = ""
+    deadline_gate: Any = None       # set_deadline_gate(): the control loop's, or None
 
     def __init__(self, options: dict | None = None, *, clock: Clock = time.monotonic):
         self.options = dict(options or {})
         self.clock = clock
         self._opened = False
         self._lock = threading.Lock()
+
+    def set_deadline_gate(self, gate) -> None:
+        """The daemon hands its drivers the control loop's deadline gate (an object with a
+        ``wait()``: liva_fsw.app.daemon.gate.DeadlineGate).  A driver with a worker thread of its
+        own (a serial reader, a MAVLink receiver, a camera solver) calls :meth:`_stand_aside`
+        between two pieces of that work, after it has stamped what it received, so that its
+        Python keeps off the GIL across the loop's deadlines."""
+        self.deadline_gate = gate
+
+    def _stand_aside(self) -> None:
+        """A worker thread, between two pieces of its work: give the GIL back to a control pass
+        in progress, stand aside if a deadline is near (nothing without a gate)."""
+        g = self.deadline_gate
+        if g is not None:
+            g.wait()
 
     def open(self) -> None:
         with self._lock:

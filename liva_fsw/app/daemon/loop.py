@@ -149,6 +149,9 @@ class Daemon:
         self.attitude = self.backend.make_driver("attitude", cfg.attitude.name, cfg.attitude.options)
         self.position = self.backend.make_driver("position", cfg.position.name, cfg.position.options)
         self.thrusters = self.backend.make_driver("thrusters", cfg.thrusters.name, cfg.thrusters.options)
+        if self.gate is not None:                # their worker threads keep clear of the deadlines too
+            for drv in (self.attitude, self.position, self.thrusters):
+                drv.set_deadline_gate(self.gate)
         self.out = Output(self.thrusters, self.pipe, None, self.esc_period)   # the pipeline's calibration table
         self.pipe.warm_up()                     # compiled kernels loaded now, not in the first tick
         self.neutral = self.out.neutral
