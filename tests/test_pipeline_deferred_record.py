@@ -82,3 +82,29 @@ def test_a_held_record_is_done_before_anything_reads_or_changes_its_state():
     assert math.isnan(p._rec_t)
     p.defer_applied_pwm(0.0, np.zeros(5))                     # a wrong shape is ignored, like record_applied_pwm's
     assert math.isnan(p._rec_t)
+
+
+def test_the_arena_step_equals_the_tuple_entry_points_bit_for_bit():
+    """step() (the arena kernel, _step_a) against push_* + tick() + record_applied_pwm (the plain
+    tuple kernels) on the same samples; and the named tuples' arrays are views of the arena."""
+    v = load_vehicle()
+    ref = r1()
+    a = ControlPipeline(v, load_gains("hybrid"), "hybrid", 1e-3)
+    b = ControlPipeline(v, load_gains("hybrid"), "hybrid", 1e-3)
+    for arr in (*a.est, a.observer.obs, a.observer.K1, a.cstate, a.out, a.thr.thrust_n, *a.vp[:6]):
+        assert np.shares_memory(arr, a._F) or np.shares_memory(arr, a._I)
+    rng = np.random.default_rng(5)
+    for k in range(2000):
+        t = k * 1e-3
+        r = np.ascontiguousarray(ref.eval(t))
+        eta = r[0] + rng.normal(0, 0.01, 6)
+        att, pos = eta[3:].copy(), eta[:3].copy()
+        oa = a.step(t, 1e-3, r, t, att, t if k % 33 == 0 else math.nan, pos if k % 33 == 0 else None, hold=True)
+        b.push_attitude(t, att)
+        if k % 33 == 0:
+            b.push_position(t, pos)
+        ob = b.tick(t, r, dt=1e-3, hold=True)
+        assert oa.ok == ob.ok and np.array_equal(oa.rows, ob.rows, equal_nan=True), k
+        if k % 20 == 0:
+            a.defer_applied_pwm(t, oa.pwm_us)
+            b.record_applied_pwm(t, ob.pwm_us)
