@@ -169,7 +169,7 @@ def test_gate_keeps_a_worker_asleep_across_a_near_deadline():
 
 
 def test_gate_worker_gives_way_to_a_pass_and_is_never_starved():
-    g = DeadlineGate(yield_s=1e-4, max_yields=1_000_000)
+    g = DeadlineGate(yield_s=1e-4, max_yields=1_000_000, max_yield_s=1e6)
     g.in_pass = True
     done = threading.Event()
 
@@ -190,6 +190,12 @@ def test_gate_worker_gives_way_to_a_pass_and_is_never_starved():
     assert bounded.yields == 3
     bounded.clear()
     assert not bounded.in_pass and bounded.deadline == math.inf
+    timed = DeadlineGate(yield_s=1e-4, max_yields=1_000_000, max_yield_s=0.01)
+    timed.in_pass = True                       # the wall-time bound ends it however many yields
+    th = threading.Thread(target=timed.wait, daemon=True)
+    th.start()
+    th.join(30.0)
+    assert not th.is_alive() and 0 < timed.yields < 1_000_000
 
 
 # -- in the daemon -------------------------------------------------------------------------------

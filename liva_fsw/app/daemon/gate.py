@@ -15,7 +15,8 @@ between two small pieces of its work (one tick record, one message):
 * when it runs while a pass is in progress (the interpreter switched to it: a forced switch,
   which would otherwise let it hold the GIL for a whole switch interval in the middle of the
   tick), it hands the GIL straight back (sleeps ``yield_s``, again while the pass lasts, at most
-  ``max_yields`` times in a row so that it is never starved);
+  ``max_yields`` times in a row and for at most ``max_yield_s`` of wall time, so that it is never
+  starved: on a loaded machine each short sleep can last milliseconds);
 * when the next deadline is less than ``guard_s`` away it sleeps, GIL released, until ``after_s``
   past it, so the control thread finds the GIL free when it wakes.
 
@@ -31,22 +32,24 @@ GUARD_S = 150e-6          # a worker stops this long before a deadline (a piece 
 AFTER_S = 150e-6          # ... and sleeps until this long after it (the control pass, most of the time)
 YIELD_S = 50e-6           # a worker caught mid-pass sleeps this long (and again while the pass lasts)
 MAX_YIELDS = 20           # ... at most this many times in a row (1 ms)
+MAX_YIELD_S = 1e-3        # ... and for at most this long in all (sleeps overrun under load)
 
 
 class DeadlineGate:
     """The control loop's next deadline for the other threads (see the module docstring)."""
 
-    __slots__ = ("deadline", "in_pass", "guard_s", "after_s", "yield_s", "max_yields", "waits", "waited_s",
+    __slots__ = ("deadline", "in_pass", "guard_s", "after_s", "yield_s", "max_yields", "max_yield_s", "waits", "waited_s",
                  "yields")
 
     def __init__(self, guard_s: float = GUARD_S, after_s: float = AFTER_S, yield_s: float = YIELD_S,
-                 max_yields: int = MAX_YIELDS):
+                 max_yields: int = MAX_YIELDS, max_yield_s: float = MAX_YIELD_S):
         self.deadline = math.inf          # CLOCK_MONOTONIC [s]; inf: no loop to keep clear of
         self.in_pass = False              # the control thread is in a pass (set and cleared by it)
         self.guard_s = float(guard_s)
         self.after_s = float(after_s)
         self.yield_s = float(yield_s)
         self.max_yields = int(max_yields)
+        self.max_yield_s = float(max_yield_s)
         self.waits = 0                    # how many times a worker stood aside before a deadline
         self.waited_s = 0.0               # ... and for how long in all
         self.yields = 0                   # how many times a worker caught mid-pass gave the GIL back
@@ -64,10 +67,12 @@ class DeadlineGate:
         """A worker, between two pieces of work: give the GIL back to a pass in progress; stand
         aside if a deadline is near."""
         n = 0
-        while self.in_pass and n < self.max_yields:
-            time.sleep(self.yield_s)
-            n += 1
-            self.yields += 1
+        if self.in_pass:
+            t_stop = time.monotonic() + self.max_yield_s
+            while self.in_pass and n < self.max_yields and time.monotonic() < t_stop:
+                time.sleep(self.yield_s)
+                n += 1
+                self.yields += 1
         t = self.deadline
         now = time.monotonic()
         if now < t - self.guard_s or now > t + self.after_s:
