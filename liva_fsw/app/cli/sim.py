@@ -35,6 +35,9 @@ def register(sub) -> None:
     p.add_argument("--duration", type=bounded("--duration", 0.0, 86400.0, lo_open=True, unit="s"), default=None, help="simulated seconds (default: the scenario's, 100)")
     p.add_argument("--gains", action="append", default=[], metavar="[KIND=]FILE",
                    help="gains file (for one controller: FILE, or KIND=FILE; repeatable)")
+    p.add_argument("--gain-scale", type=bounded("--gain-scale", 0.0, 100.0, lo_open=True), default=None, metavar="S",
+                   help="multiply every axis' K_P, K_I and K_D by S (the effort a softer loop saves: "
+                        "docs/results.md, \"The effort floor\")")
     p.add_argument("--thrust-model", choices=("on", "off"), default=None,
                    help="F_hat's model of the thrusters' dynamics in the scenarios whose thrusters lag "
                         "(default: on; off: F_hat takes the command for the thrust, the paper's assumption)")
@@ -58,6 +61,15 @@ def register(sub) -> None:
     p.add_argument("--speed", type=float, default=1.0, help="--serve: x real time (default 1)")
     p.add_argument("--live-port", type=int, default=8765, help="--serve: port (default 8765; 0: any free port)")
     p.set_defaults(func=run)
+
+
+def scale_gains(g, s: float | None):
+    """``g`` with every axis' K_P, K_I, K_D multiplied by ``s`` (None: as it is)."""
+    if s is not None and s != 1.0:
+        from liva_fsw.core.constants import DOF_NAMES
+        for ax in DOF_NAMES:
+            g.set(ax, K_P=g.get(ax, "K_P") * s, K_I=g.get(ax, "K_I") * s, K_D=g.get(ax, "K_D") * s)
+    return g
 
 
 def _gains_map(specs: list[str], controllers) -> dict:
@@ -283,6 +295,9 @@ def _run_seeds(args, scenarios, controllers, gmap, paper) -> int:
         for c in controllers:
             gfile = gmap.get(c) or gains_path(c, scenario_gains(load_scenario(sname)))
             gt = Path(gfile).read_text()
+            if args.gain_scale is not None:
+                from liva_fsw.core.controllers import load_gains
+                gt = scale_gains(load_gains(c, gfile), args.gain_scale).to_toml()
             for sd in seeds:
                 specs.append(engine.run_spec(scenario=(name, text), controller=c, gains_toml=gt, seed=sd,
                                              duration_s=args.duration, reference=args.trajectory,
@@ -358,7 +373,7 @@ def run(args) -> int:
             sc = sc.with_(thrust_model=args.thrust_model == "on")
         res, runs = {}, {}
         for c in controllers:
-            g = load_gains(c, gmap.get(c), scenario=scenario_gains(sc))
+            g = scale_gains(load_gains(c, gmap.get(c), scenario=scenario_gains(sc)), args.gain_scale)
             r = simulate(sc, c, seed=args.seed, duration_s=args.duration, gains=g, vehicle=vehicle,
                          use_current_feedforward=ff, progress=not args.quiet and not args.json)
             if r.status != "ok":
