@@ -65,11 +65,13 @@ PREDICT_BOUNDS_S = (0.0, 0.3)   # the dead-time predictor's horizon (controllers
 PREDICT_START_S = 0.11          # the start when the file has none: the thrusters' dead time
 PREDICT_STEP = 0.03
 A_STEP = 0.1             # ... of a log10 ultra-local a (--tune-a)
+MIN_STEP = 1.0 / 16.0    # the pattern search stops when its poll step falls below this (unit steps)
 CHECKPOINT_VERSION = 1
+CHECKPOINT_FLUSH_S = 15.0   # finished runs of the generation / iteration in progress are saved this often
 
 
 def register(sub) -> None:
-    p = sub.add_parser("tune", help="robust gains: CMA-ES over seeds and model draws on a Dask cluster")
+    p = sub.add_parser("tune", help="robust gains: CMA-ES or a pattern search over seeds and model draws on a Dask cluster")
     p.add_argument("--scenario", default="tracking", help=" | ".join(SCENARIOS) + " | a .toml path")
     p.add_argument("--controller", default="hybrid", choices=KINDS)
     p.add_argument("--gains", default=None, help="starting gains file (default: the shipped one)")
@@ -89,10 +91,19 @@ def register(sub) -> None:
     p.add_argument("--trajectory", choices=REFERENCES, default=None, help="fly this reference instead of the scenario's")
     p.add_argument("--duration", type=bounded("--duration", 0.0, 86400.0, lo_open=True, unit="s"), default=None, help="simulated seconds per run (default: scenario's)")
     p.add_argument("--generations", "--maxiter", dest="generations", type=bounded("--generations", 1, 100000, integer=True), default=20,
-                   help="CMA-ES generations (default 20)")
+                   help="CMA-ES generations, or pattern-search iterations (default 20)")
     p.add_argument("--popsize", type=bounded("--popsize", 2, 10000, integer=True), default=None, help="candidates per generation (default 4 + 3 ln n)")
+    p.add_argument("--method", choices=("cma", "pattern"), default="cma",
+                   help="cma: CMA-ES (default); pattern: a parallel compass / pattern search (Kolda, Lewis & "
+                        "Torczon 2003): each iteration polls z +- h e_i on every variable at once, moves to the best "
+                        "poll point that lowers J, otherwise halves h (docs/control.md)")
     p.add_argument("--sigma0", type=bounded("--sigma0", 0.0, 100.0, lo_open=True), default=1.0,
-                   help=f"initial step in units of {GAIN_STEP:g} decade per gain, {FF_STEP:g} per alpha/beta (default 1)")
+                   help=f"initial step in units of {GAIN_STEP:g} decade per gain, {FF_STEP:g} per alpha/beta (default 1); "
+                        "for --method pattern the starting poll step h (1 is a good start)")
+    p.add_argument("--min-step", type=bounded("--min-step", 0.0, 100.0, lo_open=True), default=None,
+                   help=f"--method pattern: stop when the poll step h falls below this (unit steps; default {MIN_STEP:g})")
+    p.add_argument("--no-extrapolate", action="store_true",
+                   help="--method pattern: after an accepted poll point, do not try one more step in its direction")
     p.add_argument("--span", type=bounded("--span", 0.0, 10.0, lo_open=True), default=0.7, help="log10 bounds of each gain around the start (default 0.7)")
     p.add_argument("--ff-bound", type=bounded("--ff-bound", 0.0, 10.0, lo_open=True), default=0.3, help="bound of |alpha|, |beta| (default 0.3)")
     p.add_argument("--no-windows", action="store_true", help="keep the estimator windows of the starting gains")
@@ -112,7 +123,8 @@ def register(sub) -> None:
     p.add_argument("--worst-weight", type=bounded("--worst-weight", 0.0, 1.0), default=0.3, help="share of the worst case in J (default 0.3)")
     p.add_argument("--max-error", type=bounded("--max-error", 0.0, 1000.0, lo_open=True, unit="m"), default=2.0, help="penalise a peak position error above this [m]")
     p.add_argument("--max-seconds", type=bounded("--max-seconds", 0.0, 1e7, lo_open=True, unit="s"), default=3600.0, help="stop after this wall time (default 3600)")
-    p.add_argument("--cma-seed", type=bounded("--cma-seed", 0, 2**32 - 1, integer=True), default=0, help="the optimiser's own seed (default 0)")
+    p.add_argument("--cma-seed", type=bounded("--cma-seed", 0, 2**32 - 1, integer=True), default=None,
+                   help="CMA-ES's own seed (default 0; the pattern search draws nothing)")
     p.add_argument("--scheduler", metavar="ADDRESS", default=None,
                    help="Dask scheduler (tcp://host:8786 or a scheduler file); default: an embedded local cluster")
     p.add_argument("--workers", type=bounded("--workers", 1, 256, integer=True), default=None, help="worker processes of the embedded cluster (default 2)")
@@ -246,6 +258,102 @@ def aggregate(js, worst_weight: float) -> float:
 
 
 # ---------------------------------------------------------------------------------------------
+# the pattern search (the optimiser alone: points in, J values back; no objective inside)
+
+class PatternSearch:
+    """A parallel compass search (a generalised pattern search with the 2n coordinate directions;
+    Torczon 1997, Kolda, Lewis & Torczon 2003, "Optimization by direct search", SIAM Review 45) in
+    the tuner's z-space (unit steps, box ``[zlo, zhi]``), started at z = 0 whose J is ``J0``.
+
+    Each iteration: :meth:`ask` gives the poll points z +- h e_i (clipped to the box; a point equal
+    to the centre is left out), all to be evaluated at once; :meth:`tell` with their J moves the
+    centre to the best one if it is lower than the centre's J, otherwise halves h.  After a move,
+    and with ``extrapolate``, the next :meth:`ask` is one extrapolated point (the new centre plus
+    the accepted step again, clipped), taken if it is lower still; then the next poll.  The centre's
+    J only ever goes down, so the result is never worse than the start.  ``converged`` once
+    h < ``min_step``.
+    """
+
+    def __init__(self, zlo, zhi, h0: float, min_step: float, J0: float, extrapolate: bool = True):
+        self.zlo, self.zhi = np.asarray(zlo, float), np.asarray(zhi, float)
+        if self.zlo.shape != self.zhi.shape or np.any(self.zlo > 0) or np.any(self.zhi < 0):
+            raise ValueError("pattern search: the box [zlo, zhi] must hold the start z = 0")
+        if not (h0 > 0 and min_step > 0 and math.isfinite(h0) and math.isfinite(min_step)):
+            raise ValueError(f"pattern search: steps must be positive (h0 {h0!r}, min_step {min_step!r})")
+        self.z = np.zeros(self.zlo.size)
+        self.J = float(J0)
+        self.h = float(h0)
+        self.min_step = float(min_step)
+        self.extrapolate = bool(extrapolate)
+        self.phase = "poll"
+        self._asked = None
+        self._step = None              # the accepted step (for the extrapolation)
+
+    @property
+    def converged(self) -> bool:
+        return self.h < self.min_step
+
+    def ask(self) -> tuple[list[np.ndarray], list[str]]:
+        """The points to evaluate now and their labels ("+3", "-0": direction and variable index;
+        "extrapolate")."""
+        if self.phase == "extra":
+            pts, labels = [np.clip(self.z + self._step, self.zlo, self.zhi)], ["extrapolate"]
+        else:
+            pts, labels = [], []
+            for i in range(self.z.size):
+                for sign in (+1, -1):
+                    p = self.z.copy()
+                    p[i] = np.clip(p[i] + sign * self.h, self.zlo[i], self.zhi[i])
+                    if p[i] != self.z[i]:
+                        pts.append(p)
+                        labels.append(f"{'+' if sign > 0 else '-'}{i}")
+        self._asked = (pts, labels)
+        return pts, labels
+
+    def tell(self, Js) -> dict:
+        """J of the points :meth:`ask` gave; returns what happened: ``accepted`` (the label or None),
+        ``J`` (the centre's J now), ``h`` (the step now), ``phase`` (what the next ask gives)."""
+        if self._asked is None:
+            raise RuntimeError("pattern search: tell() without ask()")
+        pts, labels = self._asked
+        self._asked = None
+        Js = [float(j) for j in Js]
+        if len(Js) != len(pts):
+            raise ValueError(f"pattern search: {len(Js)} values for {len(pts)} points")
+        ib = int(np.argmin(Js)) if Js else -1
+        accepted = None
+        if ib >= 0 and math.isfinite(Js[ib]) and Js[ib] < self.J:
+            accepted = labels[ib]
+            self._step = pts[ib] - self.z
+            self.z, self.J = pts[ib].copy(), Js[ib]
+        if self.phase == "extra":
+            self.phase = "poll"
+        elif accepted is not None:
+            nxt = np.clip(self.z + self._step, self.zlo, self.zhi)
+            self.phase = "extra" if self.extrapolate and np.any(nxt != self.z) else "poll"
+        else:
+            self.h *= 0.5
+        return {"accepted": accepted, "J": self.J, "h": self.h, "phase": self.phase}
+
+
+def pattern_minimise(f, zlo, zhi, h0: float = 1.0, min_step: float = MIN_STEP, max_iter: int = 100,
+                     extrapolate: bool = True):
+    """The pattern search on a batch objective ``f(list of z) -> list of J`` (the tuner runs the same
+    steps on the Dask engine); returns (z, J, iterations)."""
+    J0, = f([np.zeros(len(zlo))])
+    ps = PatternSearch(zlo, zhi, h0, min_step, J0, extrapolate)
+    it = 0
+    while it < max_iter and not ps.converged:
+        pts, _ = ps.ask()
+        ps.tell(f(pts) if pts else [])
+        if ps.phase == "extra":
+            pts, _ = ps.ask()
+            ps.tell(f(pts))
+        it += 1
+    return ps.z, ps.J, it
+
+
+# ---------------------------------------------------------------------------------------------
 # checkpoint
 
 def _sha(text: str) -> str:
@@ -269,6 +377,10 @@ def load_checkpoint(path: str, config: dict) -> dict:
         raise ValueError(f"--resume: {path} is checkpoint version {st.get('version')!r}, this tuner writes "
                          f"{CHECKPOINT_VERSION}")
     old = st.get("config", {})
+    old.setdefault("method", "cma")             # checkpoints from before --method were CMA-ES's
+    if old["method"] != config.get("method"):
+        raise ValueError(f"--resume: {path} was written by --method {old['method']}, this run is --method "
+                         f"{config.get('method')}; resume with the same method (or start a new checkpoint)")
     for k in sorted(set(old) | set(config)):
         if k in ("generations", "max_seconds", "report_seeds", "out", "scheduler", "workers"):
             continue                 # may change between runs
@@ -295,9 +407,15 @@ def _command(args, seeds, pseeds) -> str:
         parts += ["--trajectory", args.trajectory]
     if args.duration:
         parts += ["--duration", f"{args.duration:g}"]
+    if args.method != "cma":
+        parts += ["--method", args.method]
     parts += ["--generations", str(args.generations)]
     if args.popsize:
         parts += ["--popsize", str(args.popsize)]
+    if args.method == "pattern":
+        parts += ["--min-step", f"{_min_step(args):g}"]
+        if args.no_extrapolate:
+            parts.append("--no-extrapolate")
     parts += ["--sigma0", f"{args.sigma0:g}", "--span", f"{args.span:g}", "--ff-bound", f"{args.ff_bound:g}"]
     if args.no_windows:
         parts.append("--no-windows")
@@ -311,13 +429,37 @@ def _command(args, seeds, pseeds) -> str:
         parts += ["--freeze", args.freeze]
     parts += ["--effort-weight", f"{args.effort_weight:g}", "--chatter-weight", f"{args.chatter_weight:g}",
               "--worst-weight", f"{args.worst_weight:g}", "--max-error", f"{args.max_error:g}",
-              "--max-seconds", f"{args.max_seconds:g}", "--cma-seed", str(args.cma_seed)]
+              "--max-seconds", f"{args.max_seconds:g}"]
+    if args.method == "cma":
+        parts += ["--cma-seed", str(args.cma_seed or 0)]
     if args.report_seeds != DEFAULT_REPORT_SEEDS:
         parts += ["--report-seeds", args.report_seeds]
     if args.no_report:
         parts.append("--no-report")
     parts += ["-o", args.out]
     return shlex.join(parts)
+
+
+def _min_step(args) -> float:
+    return MIN_STEP if args.min_step is None else args.min_step
+
+
+def _check_method_flags(args) -> None:
+    """Each optimiser's own flags, refused with the other one (a flag that would do nothing)."""
+    if args.method == "pattern":
+        for flag, val in (("--popsize", args.popsize), ("--cma-seed", args.cma_seed)):
+            if val is not None:
+                raise ValueError(f"{flag} is a CMA-ES setting: it does nothing with --method pattern")
+        h_min = _min_step(args)
+        if not (math.isfinite(h_min) and h_min > 0):
+            raise ValueError(f"--min-step = {h_min!r}: a positive number of unit steps")
+        if h_min > args.sigma0:
+            raise ValueError(f"--min-step {h_min:g} is above --sigma0 {args.sigma0:g} (the starting poll step): "
+                             "the search would stop before its first poll")
+    else:
+        for flag, val in (("--min-step", args.min_step), ("--no-extrapolate", args.no_extrapolate or None)):
+            if val is not None:
+                raise ValueError(f"{flag} is a pattern-search setting: use it with --method pattern")
 
 
 def _base_gains(args, scenario_name: str):
@@ -343,8 +485,6 @@ def run(args) -> int:
 
 
 def _run(args) -> int:
-    from cmaes import CMA
-
     from liva_fsw.app import engine
     from liva_fsw.sim.scenarios import load_scenario
 
@@ -368,6 +508,8 @@ def _run(args) -> int:
             raise ValueError(f"--{name.replace('_', '-')} = {v!r}: a positive number")
     if not 0.0 <= args.worst_weight <= 1.0:
         raise ValueError(f"--worst-weight = {args.worst_weight!r}: a share in [0, 1]")
+    _check_method_flags(args)
+    pattern = args.method == "pattern"
     cases = [(s, p) for p in pseeds for s in seeds]
     base = _base_gains(args, sname)
     freeze = [a.strip() for a in args.freeze.split(",") if a.strip()]
@@ -378,20 +520,26 @@ def _run(args) -> int:
                         tune_a=args.tune_a, freeze=freeze, predict=args.predict)
     x0, lo, hi, step = space(base, layout, args.span, args.ff_bound)
     n = len(x0)
-    popsize = args.popsize or (4 + int(3 * math.log(n)))
-    if popsize < 4:
+    popsize = None if pattern else (args.popsize or (4 + int(3 * math.log(n))))
+    if popsize is not None and popsize < 4:
         raise ValueError(f"--popsize {popsize}: at least 4 (CMA-ES recombines the best half)")
     weights = {"effort": args.effort_weight, "chatter": args.chatter_weight, "max_error": args.max_error}
     command = _command(args, seeds, pseeds)
     config = {"scenario": sname, "scenario_sha": _sha(stext), "controller": args.controller,
               "start_gains_sha": _sha(base.to_toml()), "cases": cases, "layout": layout,
               "x0": x0.tolist(), "lo": lo.tolist(), "hi": hi.tolist(), "step": step.tolist(), "popsize": popsize,
-              "sigma0": args.sigma0, "cma_seed": args.cma_seed, "weights": weights, "worst_weight": args.worst_weight,
-              "duration_s": args.duration, "reference": args.trajectory, "uncertainty": args.uncertainty}
+              "sigma0": args.sigma0, "cma_seed": args.cma_seed or 0, "weights": weights, "worst_weight": args.worst_weight,
+              "duration_s": args.duration, "reference": args.trajectory, "uncertainty": args.uncertainty,
+              "method": args.method}
+    if pattern:
+        del config["popsize"], config["cma_seed"]
+        config.update(min_step=_min_step(args), extrapolate=not args.no_extrapolate)
     config = json.loads(json.dumps(config))         # the form a checkpoint holds (lists, not tuples)
     zlo, zhi = (lo - x0) / step, (hi - x0) / step
-    cma = CMA(mean=np.zeros(n), sigma=args.sigma0, bounds=np.stack([zlo, zhi], axis=1), seed=args.cma_seed,
-              population_size=popsize)
+    if not pattern:
+        from cmaes import CMA
+        cma = CMA(mean=np.zeros(n), sigma=args.sigma0, bounds=np.stack([zlo, zhi], axis=1), seed=args.cma_seed or 0,
+                  population_size=popsize)
 
     def x_of(z):
         return x0 + np.asarray(z, float) * step
@@ -405,22 +553,29 @@ def _run(args) -> int:
     state = {"version": CHECKPOINT_VERSION, "config": config, "command": command, "start": None,
              "generations": [], "pending": {}, "best": None, "runs": 0, "simulated_s": 0.0, "wall_s": 0.0,
              "workers": {}}
+    if pattern:
+        state["iterations"] = []
     if args.resume:
         state = load_checkpoint(args.checkpoint, config)
+    if args.resume and pattern:
+        state.setdefault("iterations", [])
+    elif args.resume:
         for gi, gen in enumerate(state["generations"]):
             zs = [cma.ask() for _ in range(popsize)]
             if not np.allclose(np.array(zs), np.array(gen["z"]), rtol=0, atol=1e-9):
                 raise ValueError(f"--resume: the optimiser asked other candidates than the checkpoint holds at "
                                  f"generation {gi} (another cmaes version?); start a new checkpoint")
             cma.tell(list(zip(zs, gen["J"])))
-        print(f"tune: resumed {args.checkpoint}: {len(state['generations'])} generations, best J "
+    if args.resume:
+        print(f"tune: resumed {args.checkpoint}: {len(state.get('iterations', state['generations']))} "
+              f"{'iterations' if pattern else 'generations'}, best J "
               f"{state['best']['J'] if state['best'] else float('nan'):.5g}, {state['runs']} runs", file=sys.stderr)
     wall0 = time.perf_counter() - float(state.get("wall_s", 0.0))
     last_flush = [time.perf_counter()]
 
     def checkpoint(force=False):
         state["wall_s"] = time.perf_counter() - wall0
-        if args.checkpoint and (force or time.perf_counter() - last_flush[0] > 15.0):
+        if args.checkpoint and (force or time.perf_counter() - last_flush[0] > CHECKPOINT_FLUSH_S):
             save_checkpoint(args.checkpoint, state)
             last_flush[0] = time.perf_counter()
 
@@ -467,9 +622,13 @@ def _run(args) -> int:
             checkpoint(force=True)
         print(f"tune {args.controller} on {sname}: {n} variables, {len(cases)} cases (seeds {engine.format_seeds(seeds)}"
               + (f" x parameter draws {engine.format_seeds(pseeds)}" if pseeds != [None] else ", no model uncertainty")
-              + f"), population {popsize}; start J = {state['start']['J']:.5g}", file=sys.stderr, flush=True)
+              + (f"), pattern search from step {args.sigma0:g} to {_min_step(args):g}" if pattern else
+                 f"), population {popsize}") + f"; start J = {state['start']['J']:.5g}", file=sys.stderr, flush=True)
         stopped = ""
-        while len(state["generations"]) < args.generations:
+        if pattern:
+            stopped = _pattern_loop(args, state, evaluate, client, x_of, layout, zlo, zhi, len(cases), checkpoint,
+                                    wall0)
+        while not pattern and len(state["generations"]) < args.generations:
             if time.perf_counter() - wall0 > args.max_seconds:
                 stopped = "--max-seconds reached"
                 break
@@ -513,6 +672,7 @@ def _run(args) -> int:
                 report.update(sum_iae_median=float(np.median(siae)), sum_iae_worst=float(np.max(siae)),
                               isci_median=float(np.median([r["isci"] for r in ok])),
                               tv_us_per_s_median=float(np.median([r["chatter"]["tv_us_per_s_mean"] for r in ok])),
+                              at_limit_share_median=float(np.median([r["chatter"]["at_limit_share_mean"] for r in ok])),
                               iae_median={a: float(np.median([r["iae"][a] for r in ok])) for a in DOF_NAMES})
             print(f"  report seeds {report['seeds']}: " + (
                 f"sum IAE median {report['sum_iae_median']:.4g} (worst {report['sum_iae_worst']:.4g}), ISCI median "
@@ -524,15 +684,21 @@ def _run(args) -> int:
         save_checkpoint(args.checkpoint, state)
     from liva_fsw.core.config import toml_comments
     best_g.source = command
-    header = (f"Tuned by liva-fsw tune (CMA-ES on Dask): J {state['start']['J']:.5g} -> {state['best']['J']:.5g} over "
-              f"{len(cases)} cases, {len(state['generations'])} generations, {state['runs']} runs, {wall:.0f} s wall.")
+    steps = (f"{len(state['iterations'])} iterations (final poll step {state.get('step', args.sigma0):g})" if pattern
+             else f"{len(state['generations'])} generations")
+    header = (f"Tuned by liva-fsw tune ({'pattern search' if pattern else 'CMA-ES'} on Dask): J {state['start']['J']:.5g} "
+              f"-> {state['best']['J']:.5g} over {len(cases)} cases, {steps}, {state['runs']} runs, {wall:.0f} s wall"
+              + (f"; {stopped}." if stopped else "."))
     if report and "sum_iae_median" in report:
         header += (f"\nOn the report seeds {report['seeds']}: sum IAE median {report['sum_iae_median']:.4g}, worst "
                    f"{report['sum_iae_worst']:.4g}; ISCI median {report['isci_median']:.4g}; PWM TV median "
-                   f"{report['tv_us_per_s_median']:.4g} us/s; {report['failed']} failed.")
+                   f"{report['tv_us_per_s_median']:.4g} us/s; at a rail {100 * report['at_limit_share_median']:.2g} % "
+                   f"(median); {report['failed']} failed.")
     Path(args.out).write_text(toml_comments(header) + best_g.to_toml())
     summary = {"command": command, "scenario": sname, "controller": args.controller, "cases": len(cases),
-               "variables": n, "popsize": popsize, "generations": len(state["generations"]),
+               "variables": n, "method": args.method, "popsize": popsize, "generations": len(state["generations"]),
+               "iterations": len(state["iterations"]) if pattern else None,
+               "stopped": stopped or None,
                "runs": state["runs"], "simulated_s": round(state["simulated_s"], 3), "wall_s": round(wall, 2),
                "simulated_s_per_wall_s": round(state["simulated_s"] / max(wall, 1e-9), 3),
                "J_start": state["start"]["J"], "J_best": state["best"]["J"], "workers": state["workers"],
@@ -544,3 +710,79 @@ def _run(args) -> int:
           f"{summary['simulated_s_per_wall_s']:.3g} simulated s per wall s) on {len(state['workers'])} workers; "
           f"wrote {args.out}")
     return 0
+
+
+def _label(label: str, layout) -> str:
+    """"+3" -> "+y.K_D" (the direction of a poll point, by its variable)."""
+    if label[:1] in "+-" and label[1:].isdigit():
+        ax, key = layout[int(label[1:])]
+        return f"{label[0]}{ax}.{key}"
+    return label
+
+
+def _pattern_loop(args, state, evaluate, client, x_of, layout, zlo, zhi, ncases, checkpoint, wall0) -> str:
+    """The pattern search on the engine: replays the checkpoint's iterations (checking that the
+    search asks the same points), then iterates; returns why it stopped ("" at --generations)."""
+    ps = PatternSearch(zlo, zhi, args.sigma0, _min_step(args), state["start"]["J"], not args.no_extrapolate)
+    for it, rec in enumerate(state["iterations"]):
+        for phase in ("poll", "extra"):
+            if phase == "extra" and ps.phase != "extra":
+                if rec.get("extra") is not None:
+                    raise ValueError(f"--resume: iteration {it} of the checkpoint has an extrapolation this search "
+                                     "would not try; start a new checkpoint")
+                break
+            pts, _ = ps.ask()
+            got = rec.get(phase) or {}
+            if len(got.get("z", [])) != len(pts) or (pts and not np.allclose(np.array(pts), np.array(got["z"]),
+                                                                            rtol=0, atol=1e-9)):
+                raise ValueError(f"--resume: the pattern search asked other points than the checkpoint holds at "
+                                 f"iteration {it} ({phase}); start a new checkpoint")
+            ps.tell(got["J"])
+        if abs(ps.h - float(rec["h"])) > 1e-12 or abs(ps.J - float(rec["J"])) > 1e-12 * max(1.0, abs(ps.J)):
+            raise ValueError(f"--resume: replaying iteration {it} gave step {ps.h:g} and J {ps.J:.6g}, the checkpoint "
+                             f"holds {rec['h']:g} and {rec['J']:.6g}; start a new checkpoint")
+    state["step"] = ps.h
+    t_it = time.perf_counter()
+    while True:
+        if ps.converged:
+            return f"poll step {ps.h:g} below --min-step {ps.min_step:g} (converged)"
+        if len(state["iterations"]) >= args.generations:
+            return ""
+        if time.perf_counter() - wall0 > args.max_seconds:
+            return "--max-seconds reached"
+        it = len(state["iterations"])
+        h_before, J_before = ps.h, ps.J
+        rec = {"h_poll": h_before}
+        moves, failed, nruns = [], 0, 0
+        for phase in ("poll", "extra"):
+            if phase == "extra" and ps.phase != "extra":
+                break
+            pts, labels = ps.ask()
+            xs = [x_of(z) for z in pts]
+            Js, per = evaluate(client, xs, f"i{it}{phase[0]}") if pts else ([], [])
+            out = ps.tell(Js)
+            failed += sum(r["status"] != "ok" for rs in per for r in rs)
+            nruns += len(pts) * ncases
+            rec[phase] = {"z": [np.asarray(z).tolist() for z in pts], "J": [float(j) for j in Js],
+                          "labels": labels, "accepted": out["accepted"]}
+            if out["accepted"] is not None:
+                moves.append(_label(out["accepted"], layout))
+        rec.update(h=ps.h, J=ps.J, failed_runs=failed)
+        rec.setdefault("extra", None)
+        state["iterations"].append(rec)
+        state["step"] = ps.h
+        if ps.J < state["best"]["J"]:
+            state["best"] = {"J": float(ps.J), "x": x_of(ps.z).tolist(), "generation": it}
+        state["pending"] = {}
+        checkpoint(force=True)
+        el = time.perf_counter() - wall0
+        dt = time.perf_counter() - t_it
+        t_it = time.perf_counter()
+        polled = rec["poll"]["J"]
+        what = (f"moved {' then '.join(moves)} (J {J_before:.5g} -> {ps.J:.5g})" if moves else
+                f"no poll point lower, step {h_before:g} -> {ps.h:g}")
+        print(f"  iteration {it + 1:3d}/{args.generations}: best J {state['best']['J']:.5g}, step {h_before:g}: {what}"
+              f" (poll {min(polled) if polled else float('nan'):.5g} .. median "
+              f"{np.median(polled) if polled else float('nan'):.5g} over {len(polled)} points; {failed} of {nruns} "
+              f"runs failed), {dt:.0f} s; {state['runs']} runs, {state['simulated_s'] / max(el, 1e-9):.3g} simulated s "
+              "per wall s", file=sys.stderr, flush=True)
