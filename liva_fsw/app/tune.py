@@ -621,7 +621,8 @@ def _run(args) -> int:
             state["pending"] = {}
             checkpoint(force=True)
         print(f"tune {args.controller} on {sname}: {n} variables, {len(cases)} cases (seeds {engine.format_seeds(seeds)}"
-              + (f" x parameter draws {engine.format_seeds(pseeds)}" if pseeds != [None] else ", no model uncertainty")
+              + (f" x parameter draws {engine.format_seeds(pseeds)}" if pseeds != [None] else
+                 (f", {unc:g} model uncertainty drawn by each noise seed" if unc > 0 else ", no model uncertainty"))
               + (f"), pattern search from step {args.sigma0:g} to {_min_step(args):g}" if pattern else
                  f"), population {popsize}") + f"; start J = {state['start']['J']:.5g}", file=sys.stderr, flush=True)
         stopped = ""
