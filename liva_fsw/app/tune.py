@@ -674,6 +674,8 @@ def _run(args) -> int:
                               isci_median=float(np.median([r["isci"] for r in ok])),
                               tv_us_per_s_median=float(np.median([r["chatter"]["tv_us_per_s_mean"] for r in ok])),
                               at_limit_share_median=float(np.median([r["chatter"]["at_limit_share_mean"] for r in ok])),
+                              at_limit_share_max_median=float(np.median([r["chatter"]["at_limit_share_max"]
+                                                                         for r in ok])),
                               iae_median={a: float(np.median([r["iae"][a] for r in ok])) for a in DOF_NAMES})
             print(f"  report seeds {report['seeds']}: " + (
                 f"sum IAE median {report['sum_iae_median']:.4g} (worst {report['sum_iae_worst']:.4g}), ISCI median "
@@ -693,8 +695,9 @@ def _run(args) -> int:
     if report and "sum_iae_median" in report:
         header += (f"\nOn the report seeds {report['seeds']}: sum IAE median {report['sum_iae_median']:.4g}, worst "
                    f"{report['sum_iae_worst']:.4g}; ISCI median {report['isci_median']:.4g}; PWM TV median "
-                   f"{report['tv_us_per_s_median']:.4g} us/s; at a rail {100 * report['at_limit_share_median']:.2g} % "
-                   f"(median); {report['failed']} failed.")
+                   f"{report['tv_us_per_s_median']:.4g} us/s; at a rail {100 * report['at_limit_share_max_median']:.2g} % "
+                   f"of the time (median of the busiest thruster's share); {report['failed']} failed."
+                   "\nIAE medians: " + ", ".join(f"{a} {report['iae_median'][a]:.4g}" for a in DOF_NAMES) + ".")
     Path(args.out).write_text(toml_comments(header) + best_g.to_toml())
     summary = {"command": command, "scenario": sname, "controller": args.controller, "cases": len(cases),
                "variables": n, "method": args.method, "popsize": popsize, "generations": len(state["generations"]),
