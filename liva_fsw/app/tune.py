@@ -27,6 +27,11 @@ need n + 1 runs per case and then a sequential line search, and their gradients 
 (divergence penalties, saturation, chatter, seed noise) are unreliable.  CMA-ES also needs no
 gradient scaling and is invariant to how the variables are scaled.
 
+``--method pattern``: a parallel compass / pattern search (:class:`PatternSearch`) on the same
+variables, bounds and unit steps, for refining a start that is already good (where CMA-ES's
+population is mostly worse than its mean): each iteration polls the 2n points z +- h e_i as one
+batch of tasks, moves to the best lower one (then one extrapolated step), otherwise halves h.
+
 Engine: ``liva_fsw.app.engine`` (Dask distributed): an embedded LocalCluster with one worker
 process per core by default, ``--scheduler ADDRESS`` for a cluster started with ``dask scheduler``
 and ``dask worker``.  Progress lines go to stderr; ``--checkpoint FILE`` saves the optimiser's
