@@ -103,3 +103,52 @@ def test_the_unit_and_the_udev_rule_give_the_service_the_device():
     assert re.search(r'KERNEL=="cpu_dma_latency".*GROUP="liva".*MODE="0660"', rule)
     group = re.search(r"(?m)^Group=(\S+)", unit).group(1)
     assert f'GROUP="{group}"' in rule
+
+
+def test_the_other_threads_are_kept_off_the_control_cpus_and_given_back():
+    """clock.OthersOff, from a thread pinned to one CPU: every other thread of the process goes to
+    the remaining CPUs (a thread started afterwards inherits that), and restore() gives each its
+    old set back.  Needs two CPUs."""
+    import threading
+
+    from liva_fsw.app.daemon.clock import OthersOff
+    cpus = sorted(os.sched_getaffinity(os.getpid()))
+    if len(cpus) < 2:
+        pytest.skip("needs two CPUs")
+    ctl = {cpus[-1]}
+    rest = set(cpus) - ctl
+    parked = threading.Event()
+    stop = threading.Event()
+    tids = {}
+
+    def other():
+        tids["other"] = threading.get_native_id()
+        parked.set()
+        stop.wait(30)
+
+    th = threading.Thread(target=other, daemon=True)
+    th.start()
+    parked.wait(10)
+    before = os.sched_getaffinity(tids["other"])
+    out = {}
+
+    def control():
+        os.sched_setaffinity(0, ctl)
+        o = OthersOff(ctl)
+        out["note"] = o.note
+        out["main"] = os.sched_getaffinity(os.getpid())
+        out["other"] = os.sched_getaffinity(tids["other"])
+        out["self"] = os.sched_getaffinity(0)
+        o.restore()
+        out["main_after"] = os.sched_getaffinity(os.getpid())
+        out["other_after"] = os.sched_getaffinity(tids["other"])
+
+    c = threading.Thread(target=control)
+    c.start()
+    c.join(30)
+    stop.set()
+    th.join(10)
+    assert out["note"].startswith("other threads (") and f"on CPUs {sorted(rest)}" in out["note"]
+    assert out["main"] == rest and out["other"] == rest and out["self"] == ctl
+    assert out["main_after"] == set(cpus) and out["other_after"] == before
+    assert OthersOff(()).note == "" and OthersOff(set(cpus)).note.startswith("other threads left on all CPUs")

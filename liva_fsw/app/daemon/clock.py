@@ -31,6 +31,7 @@ import ctypes
 import ctypes.util
 import os
 import selectors
+import threading
 import time
 
 SPIN_S = 100e-6          # default busy-wait before each deadline (wake-up latency it absorbs)
@@ -252,6 +253,53 @@ class CpuLatencyRequest:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class OthersOff:
+    """Move every other thread of this process off ``cpus`` (the control thread's CPUs), so that
+    nothing of the daemon's own runs on them while the control thread sleeps between two
+    deadlines and leaves its caches cold; threads started later inherit their creator's set, so
+    they stay off too.  :meth:`restore` gives the threads still alive their old sets back (a
+    process that runs several daemons, the tests, keeps all its CPUs).  Never raises: ``note``
+    says what was done or why not.
+
+    Measured (the 1 kHz loop, SCHED_FIFO 80 on CPU 1, idle machine, 20 s each, two pairs): ticks
+    over 100 us 14.2 % and 7.0 % with the other threads free to use CPU 1, 3.0 % and 3.2 % with
+    them kept on CPU 0; tick p99 184 / 143 us against 122 / 138 us (docs/performance.md)."""
+
+    def __init__(self, cpus):
+        self.saved: dict[int, set] = {}
+        self.note = ""
+        if not cpus or not hasattr(os, "sched_setaffinity"):
+            return
+        want = set(int(c) for c in cpus)
+        try:
+            rest = os.sched_getaffinity(os.getpid()) - want    # the main thread's set, less the control CPUs
+            if not rest:
+                self.note = f"other threads left on all CPUs (none besides {sorted(want)})"
+                return
+            me = threading.get_native_id()
+            for name in os.listdir("/proc/self/task"):
+                tid = int(name)
+                if tid == me:
+                    continue
+                try:
+                    old = os.sched_getaffinity(tid)
+                    os.sched_setaffinity(tid, rest)
+                    self.saved[tid] = old
+                except (PermissionError, OSError):
+                    pass
+            self.note = f"other threads ({len(self.saved)}) on CPUs {sorted(rest)}"
+        except (OSError, ValueError) as exc:
+            self.note = f"other threads not moved off {sorted(want)} ({getattr(exc, 'strerror', None) or exc})"
+
+    def restore(self) -> None:
+        saved, self.saved = self.saved, {}
+        for tid, old in saved.items():
+            try:
+                os.sched_setaffinity(tid, old)
+            except (PermissionError, OSError):
+                pass                         # (the thread has ended)
 
 
 def realtime_setup(priority: int = 0, cpus=()) -> list[str]:

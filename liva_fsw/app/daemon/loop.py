@@ -51,7 +51,8 @@ from pathlib import Path
 import numpy as np
 
 from liva_fsw.app.daemon import commands, mission, snapshot
-from liva_fsw.app.daemon.clock import CpuLatencyRequest, check_clock, clock_for, new_event_loop, realtime_setup
+from liva_fsw.app.daemon.clock import (CpuLatencyRequest, OthersOff, check_clock, clock_for, new_event_loop,
+                                       realtime_setup)
 from liva_fsw.app.daemon.commands import CommandError, CommandIntake
 from liva_fsw.app.daemon.config import DaemonConfig
 from liva_fsw.app.daemon.gate import DeadlineGate
@@ -214,6 +215,7 @@ class Daemon:
         self.realtime_notes: list[str] = []      # what realtime_setup could and could not do
         self.realtime_notes_process: list[str] = []   # ... for the daemon's other threads
         self.cpu_latency_note = ""                # what the PM QoS CPU latency request got (clock.py)
+        self._others_off: OthersOff | None = None   # the other threads kept off the control CPUs
         self._cpu_latency: CpuLatencyRequest | None = None
         self.stalls = 0                          # ticks that came a loop_stall threshold late
         self.reinits = 0                         # estimator + observer re-initialisations
@@ -612,6 +614,10 @@ class Daemon:
     def _control_thread(self) -> None:
         try:
             self.realtime_notes = realtime_setup(self.cfg.rt_priority, self.cfg.cpu_affinity)
+            if self.cfg.cpu_affinity and f"CPU affinity {sorted(self.cfg.cpu_affinity)}" in self.realtime_notes:
+                self._others_off = OthersOff(self.cfg.cpu_affinity)   # its CPUs for this thread alone
+                if self._others_off.note:
+                    self.realtime_notes.append(self._others_off.note)
             st = self._loop_begin()
             wait, fast_clock, flying, stop = self.clock.wait_until, self.clock.kind == "fast", _FLYING, self._ctl_stop
             gc_off = self.cfg.gc_freeze
@@ -1015,6 +1021,9 @@ class Daemon:
             self._cpu_latency = None
 
     def _rt_process_restore(self) -> None:
+        if self._others_off is not None:
+            self._others_off.restore()
+            self._others_off = None
         if self._cpu_latency is not None:
             self._cpu_latency.close()
             self._cpu_latency = None
