@@ -16,6 +16,7 @@ import pytest  # noqa: E402
 from liva_fsw.app.daemon.config import load_daemon_config  # noqa: E402
 from liva_fsw.drivers.vn100 import Vn100  # noqa: E402
 from liva_fsw.sim.vn100 import SimVn100  # noqa: E402
+from polling import wait_until  # noqa: E402
 
 
 class HoldingGate:
@@ -33,15 +34,6 @@ class HoldingGate:
         time.sleep(self.HOLD_S)
 
 
-def _wait(cond, timeout=10.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.005)
-    return False
-
-
 @pytest.mark.e2e
 def test_the_vn100_reader_stamps_then_stands_aside():
     gate = HoldingGate()
@@ -51,7 +43,7 @@ def test_the_vn100_reader_stamps_then_stands_aside():
         d = Vn100({"port": dev.port, "baud": 921600, "output": "binary", "rate_hz": 100})
         d.set_deadline_gate(gate)
         with d:
-            assert _wait(lambda: d.latest_with_count()[1] >= 20)
+            assert wait_until(lambda: d.latest_with_count()[1] >= 20, timeout=10.0)
             s = d.latest()
             seen = time.monotonic()
     readers = [t for name, t in gate.calls if name.startswith("vn100:")]
@@ -87,6 +79,6 @@ def test_the_mavlink_io_thread_waits_on_the_gate_after_stamping(tmp_path):
         with drv:
             assert drv.link.deadline_gate is gate
             n0 = len(gate.calls)
-            assert _wait(lambda: len(gate.calls) > n0 + 10)     # the board's stream, parsed after the gate
+            assert wait_until(lambda: len(gate.calls) > n0 + 10, timeout=10.0)     # the board's stream, parsed after the gate
             assert drv.link_ok()
     assert any(name.startswith("mavlink-io") for name, _ in gate.calls)
