@@ -113,8 +113,9 @@ def test_the_other_threads_are_kept_off_the_control_cpus_and_given_back():
 
     from liva_fsw.app.daemon.clock import OthersOff
     cpus = sorted(os.sched_getaffinity(os.getpid()))
-    if len(cpus) < 2:
-        pytest.skip("needs two CPUs")
+    assert OthersOff(()).note == "" and OthersOff(set(cpus)).note.startswith("other threads left on all CPUs")
+    if len(cpus) < 2:                          # one CPU: nowhere to move them, which the note says
+        return
     ctl = {cpus[-1]}
     rest = set(cpus) - ctl
     parked = threading.Event()
@@ -151,4 +152,3 @@ def test_the_other_threads_are_kept_off_the_control_cpus_and_given_back():
     assert out["note"].startswith("other threads (") and f"on CPUs {sorted(rest)}" in out["note"]
     assert out["main"] == rest and out["other"] == rest and out["self"] == ctl
     assert out["main_after"] == set(cpus) and out["other_after"] == before
-    assert OthersOff(()).note == "" and OthersOff(set(cpus)).note.startswith("other threads left on all CPUs")

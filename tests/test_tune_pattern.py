@@ -1,12 +1,12 @@
 """``liva-fsw tune --method pattern``: the compass / pattern search (poll z +- h e_i, move to the best
 lower point, else halve h) on its own, its flags, and resuming an interrupted run."""
-import argparse
 import json
 
 import numpy as np
 import pytest
 
 from liva_fsw.app import engine, tune
+from test_tune_cases import _args  # noqa: E402  (the tune CLI's parser, shared)
 
 
 def _batch(f, log=None):
@@ -87,16 +87,6 @@ def test_extrapolation_follows_a_slope_further():
     z2, _, _ = tune.pattern_minimise(f, [-1.0, -1.0], [3.0, 1.0], h0=1.0, min_step=0.25, max_iter=2,
                                      extrapolate=False)
     assert z2[0] == pytest.approx(2.0)
-
-
-def _args(**kw):
-    p = argparse.ArgumentParser()
-    sub = p.add_subparsers()
-    tune.register(sub)
-    argv = ["tune", "-o", kw.pop("out", "/nonexistent/g.toml")]
-    for k, v in kw.items():
-        argv += [f"--{k.replace('_', '-')}"] + ([] if v is True else [str(v)])
-    return p.parse_args(argv)
 
 
 def test_bad_flags_are_refused_with_exit_2(capsys):

@@ -385,34 +385,23 @@ A_ROWS = 37
 _VP_KINDS = ("f2", "f2", "f2", "f2", "f1", "f1", "s", "s", "f1", "f1", "s")
 
 
+# (one view function per rank serves both arenas: numba compiles it for float64 and for int64)
 @njit(cache=True, inline="always")
-def _af1(F, L, k):
+def _view1(F, L, k):
     o = L[k, 0]
     return F[o:o + L[k, 1]]
 
 
 @njit(cache=True, inline="always")
-def _af2(F, L, k):
+def _view2(F, L, k):
     o, a, b = L[k, 0], L[k, 1], L[k, 2]
     return F[o:o + a * b].reshape((a, b))
 
 
 @njit(cache=True, inline="always")
-def _af3(F, L, k):
+def _view3(F, L, k):
     o, a, b, c = L[k, 0], L[k, 1], L[k, 2], L[k, 3]
     return F[o:o + a * b * c].reshape((a, b, c))
-
-
-@njit(cache=True, inline="always")
-def _ai1(I, L, k):
-    o = L[k, 0]
-    return I[o:o + L[k, 1]]
-
-
-@njit(cache=True, inline="always")
-def _ai2(I, L, k):
-    o, a, b = L[k, 0], L[k, 1], L[k, 2]
-    return I[o:o + a * b].reshape((a, b))
 
 
 @njit(cache=True)
@@ -424,27 +413,27 @@ def _step_a(t, dt, ref, F, I, G, int_limit, use_ff, alloc, hold, ta, ya, tp, yp,
     in between); then push the new samples (attitude ``ya`` stamped ``ta``, position ``yp`` at
     ``tp``, then a held position ``yh`` at ``th``; a NaN stamp: none); then :func:`tick_kernel`."""
     L = I[:4 * A_ROWS].reshape((A_ROWS, 4))
-    e = EstimatorState(_af2(F, L, A_TB), _af3(F, L, A_YB), _ai2(I, L, A_META), _af2(F, L, A_ES),
-                       _af1(F, L, A_WT), _af3(F, L, A_WH), _ai1(I, L, A_WMETA), _af1(F, L, A_WIN),
-                       _af2(F, L, A_TR_X), _af1(F, L, A_TR_T), _af2(F, L, A_TR_F), _ai1(I, L, A_TR_META))
-    vp = (_af2(F, L, A_VP), _af2(F, L, A_VP + 1), _af2(F, L, A_VP + 2), _af2(F, L, A_VP + 3),
-          _af1(F, L, A_VP + 4), _af1(F, L, A_VP + 5), F[L[A_VP + 6, 0]], F[L[A_VP + 7, 0]],
-          _af1(F, L, A_VP + 8), _af1(F, L, A_VP + 9), F[L[A_VP + 10, 0]])
-    obs = ObserverState(_af2(F, L, A_OBS), _af2(F, L, A_K1), _af2(F, L, A_K2), vp)
-    thr = ThrusterGrid(_af2(F, L, A_THRUST_N), _af2(F, L, A_PWM), _ai1(I, L, A_LENGTH),
+    e = EstimatorState(_view2(F, L, A_TB), _view3(F, L, A_YB), _view2(I, L, A_META), _view2(F, L, A_ES),
+                       _view1(F, L, A_WT), _view3(F, L, A_WH), _view1(I, L, A_WMETA), _view1(F, L, A_WIN),
+                       _view2(F, L, A_TR_X), _view1(F, L, A_TR_T), _view2(F, L, A_TR_F), _view1(I, L, A_TR_META))
+    vp = (_view2(F, L, A_VP), _view2(F, L, A_VP + 1), _view2(F, L, A_VP + 2), _view2(F, L, A_VP + 3),
+          _view1(F, L, A_VP + 4), _view1(F, L, A_VP + 5), F[L[A_VP + 6, 0]], F[L[A_VP + 7, 0]],
+          _view1(F, L, A_VP + 8), _view1(F, L, A_VP + 9), F[L[A_VP + 10, 0]])
+    obs = ObserverState(_view2(F, L, A_OBS), _view2(F, L, A_K1), _view2(F, L, A_K2), vp)
+    thr = ThrusterGrid(_view2(F, L, A_THRUST_N), _view2(F, L, A_PWM), _view1(I, L, A_LENGTH),
                        F[L[A_PWM_MIN, 0]], F[L[A_PWM_NEUTRAL, 0]], F[L[A_PWM_MAX, 0]])
-    cstate = _af2(F, L, A_CSTATE)
-    out = _af2(F, L, A_OUT)
-    w6 = _af1(F, L, A_W6)
+    cstate = _view2(F, L, A_CSTATE)
+    out = _view2(F, L, A_OUT)
+    w6 = _view1(F, L, A_W6)
     a = Allocation(*alloc)
     if rt == rt:
-        rpwm = _af1(F, L, A_REC_PWM)
+        rpwm = _view1(F, L, A_REC_PWM)
         finite = True
         for i in range(rpwm.shape[0]):
             if not np.isfinite(rpwm[i]):
                 finite = False
         if finite:
-            thrust = _af1(F, L, A_THRUST)
+            thrust = _view1(F, L, A_THRUST)
             grid_pwm_to_force(thr, rpwm, thrust)
             _record_core(rt, thrust, e.wt, e.wh, e.wmeta, e.tr_x, e.tr_t, e.tr_f, e.tr_meta, cstate, a.P, a.K_T, out)
     if ta == ta:
